@@ -429,6 +429,35 @@ class TreeRss(threading.Thread):
         self.join()
 
 
+# ---------------------------------------------------------------- neighbours
+class Neighbours:
+    """How many cores other processes kept busy during a phase: the machine's busy time
+    (/proc/stat) less this benchmark's own (its process and its finished children)."""
+
+    def __init__(self) -> None:
+        self.start = (self.busy(), self.own(), time.perf_counter())
+
+    @staticmethod
+    def busy() -> float:
+        try:
+            with open("/proc/stat") as f:
+                v = [int(x) for x in f.readline().split()[1:9]]
+        except OSError:
+            return 0.0
+        user, nice, system, _idle, _iowait, irq, softirq, steal = v
+        return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+    @staticmethod
+    def own() -> float:
+        t = os.times()
+        return t.user + t.system + t.children_user + t.children_system
+
+    def cores(self) -> float:
+        busy, own, start = self.start
+        elapsed = time.perf_counter() - start
+        return max(0.0, (self.busy() - busy) - (self.own() - own)) / elapsed if elapsed else 0.0
+
+
 # ---------------------------------------------------------------- the report
 def machine() -> dict[str, Any]:
     import torch
@@ -556,7 +585,13 @@ def markdown(r: dict[str, Any]) -> str:
             f"{mem['process_tree_peak_rss_bytes'] / 2**20:,.0f} MiB "
             f"({mem['helper_processes']} helper processes) |"
         )
-    lines += ["", f"Wall time of this benchmark: {r['wall_s']:.0f} s.", ""]
+    busy = ", ".join(f"{k} {v:.2f}" for k, v in r.get("neighbour_cores", {}).items())
+    lines += [
+        "",
+        f"Cores kept busy by other processes during each phase (0 = a quiet machine): {busy}.",
+        f"Wall time of this benchmark: {r['wall_s']:.0f} s.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -602,10 +637,14 @@ def main() -> int:
     result["modes"] = [mode_name(*m) for m in modes]
     result["default_mode"] = mode_name(*default_mode(a.device))
 
+    neighbours: dict[str, float] = {}
     print("bench: matmul rates at the networks' shapes", flush=True)
+    probe = Neighbours()
     result["matmul"] = child(["worker-matmul", *common], 300, env)
+    neighbours["matmul"] = probe.cores()
 
     print("bench: update alone", flush=True)
+    probe = Neighbours()
     result["update"] = {}
     for preset in PRESETS:
         for precision, compiled in modes:
@@ -622,6 +661,7 @@ def main() -> int:
                 flush=True,
             )
 
+    neighbours["update"] = probe.cores()
     td3 = result["update"]["td3"]
     fastest = max(modes, key=lambda m: td3[mode_name(*m)]["updates_per_s"]["median"])
     fastest_fp32 = max(
@@ -630,6 +670,7 @@ def main() -> int:
     )
     runs = {"default": default_mode(a.device), "fastest": fastest, "fastest fp32": fastest_fp32}
     print("bench: end to end", flush=True)
+    probe = Neighbours()
     e2e: dict[str, Any] = {}
     done: dict[tuple[str, bool], dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="td3lab-bench-") as tmp:
@@ -646,10 +687,14 @@ def main() -> int:
     if "skipped" not in sb3:
         print(f"bench:   sb3                   {sb3['steps_per_s']['median']:7.1f} steps/s")
     result["end_to_end"] = {"td3lab": e2e, "sb3": sb3}
+    neighbours["end_to_end"] = probe.cores()
 
     print("bench: memory with a full 1M buffer", flush=True)
     result["memory"] = {}
-    for name, mode in (("default", default_mode(a.device)), ("fastest", fastest)):
+    memory_runs = {"default": default_mode(a.device), "fastest": fastest}
+    if memory_runs["fastest"] == memory_runs["default"]:
+        del memory_runs["fastest"]
+    for name, mode in memory_runs.items():
         flags = ["--precision", mode[0], "--compile", "true" if mode[1] else "false"]
         rss = child(["worker-rss", *flags, *common], 300, env)
         result["memory"][f"{name} ({mode_name(*mode)})"] = rss
@@ -672,6 +717,7 @@ def main() -> int:
             }
     result["ratios"] = ratios
     result["machine"]["loadavg_end"] = os.getloadavg()
+    result["neighbour_cores"] = neighbours
     result["wall_s"] = time.perf_counter() - started
 
     a.out.mkdir(parents=True, exist_ok=True)

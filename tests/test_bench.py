@@ -5,7 +5,12 @@ import json
 import subprocess
 import sys
 
+import torch
 from conftest import ROOT
+
+from td3lab.agent import compiler_missing
+
+COMPILER = compiler_missing(torch.device("cpu")) is None
 
 
 def test_bench_quick_mode_writes_its_results(tmp_path):
@@ -25,7 +30,8 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
     for per_mode in result["update"].values():
         for u in per_mode.values():
             assert u["updates"] > 0 and u["updates_per_s"]["median"] > 0
-            assert u["compiled"] == u["mode"].endswith("compile")  # no silent eager fallback
+            # no silent eager fallback where a compiler is present
+            assert u["compiled"] == (u["mode"].endswith("compile") and COMPILER)
     for preset in result["update"]:
         for precision in ("fp32", "bf16"):
             assert result["matmul"][preset][precision]["bound_updates_per_s"] > 0

@@ -12,7 +12,7 @@ import torch
 
 from td3lab import agent as agent_module
 from td3lab import checkpoint as ckpt
-from td3lab.agent import TD3Agent, adam_step, resolve_precision, speed_modes
+from td3lab.agent import TD3Agent, adam_step, compiler_missing, resolve_precision, speed_modes
 from td3lab.buffer import Batch
 from td3lab.config import Config, resolve
 from td3lab.trainer import Trainer
@@ -20,6 +20,7 @@ from td3lab.trainer import Trainer
 OBS, ACT, B = 24, 4, 64
 DEFAULT = (resolve_precision(Config().precision, torch.device("cpu")), Config().compile)
 OTHER_MODES = [m for m in speed_modes() if m != DEFAULT]
+COMPILER = compiler_missing(torch.device("cpu")) is None  # else compile=true runs eagerly
 # relative tolerance on gradients (Adam's first moments) and on logged statistics
 TOLERANCE = {"fp32": (1e-5, 1e-5), "bf16": (0.10, 0.02)}
 
@@ -73,7 +74,7 @@ def test_every_mode_computes_the_fp32_eager_update(preset, mode):
     # The first update: Adam's first moment is then 0.1 × the critics' gradient.
     for a in (ref, other):
         a.update(fixed_batch())
-    assert other.compiled == mode[1]
+    assert other.compiled == (mode[1] and COMPILER)
     assert relative(moments(other.critic_optimizer), moments(ref.critic_optimizer)) < grad_tol
     r, o = ref.stats.read(ref.cfg.n_critics), other.stats.read(ref.cfg.n_critics)
     for key, value in r.items():
@@ -171,7 +172,7 @@ def test_td3_learns_pendulum_in_every_mode(tmp_path, mode):
     )
     t = Trainer(cfg, tmp_path, progress=False)
     t.run()
-    assert t.agent.compiled == mode[1]
+    assert t.agent.compiled == (mode[1] and COMPILER)
     returns = evals(tmp_path)
     assert len(returns) == 3
     assert returns[-1] > -400, returns

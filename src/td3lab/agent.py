@@ -10,9 +10,10 @@ Two config fields change how the update is computed, never what it computes
   autocast; weights, gradients, Adam's state, the networks' output layers, the targets and
   the losses stay float32. `auto` (the default) is bf16 where the device multiplies
   bfloat16 matrices natively, else fp32: `TD3Agent.precision` says which.
-- `compile`: each of the update's two stages (critics; actor and targets) is one function,
-  forward, gradients and Adam step together, that `torch.compile` turns into one graph.
-  Where no compiler is found the update runs eagerly after one warning line.
+- `compile`: each of the update's two stages (critics; actor) is one function, loss and
+  gradients, that `torch.compile` turns into one graph; Adam's fused kernels and the soft
+  update run as they are. Where no compiler is found, or compiling fails, the update runs
+  eagerly after one warning line.
 
 The random target-smoothing noise is drawn eagerly from the agent's generator before each
 stage, so every mode consumes the same random stream.
@@ -39,6 +40,13 @@ class TD3Agent:
     """Actor, N critics, their targets, and their Adam optimizers."""
 
     def __init__(self, cfg: Config, obs_dim: int, act_dim: int, device: torch.device) -> None:
+        if torch.device(device).type == "cpu":
+            # Flush denormals to zero. Adam's first moment of a weight whose gradient is
+            # exactly zero (a dead ReLU unit) decays by β1 each step into the denormal
+            # range, where x86 arithmetic is ~100x slower: measured in training, Adam's
+            # step went from 0.13 ms to 1.4 ms. Set here, before the first parallel torch
+            # operation of a run, so that PyTorch's worker threads inherit it.
+            torch.set_flush_denormal(True)
         self.cfg = cfg
         self.device = device
         self.act_dim = act_dim
@@ -92,6 +100,7 @@ class TD3Agent:
 
     def update(self, batch: Batch) -> None:
         """One critic update and, every `policy_delay` updates, one actor and target update."""
+        # Critics: gradients of the critic loss (see `_critic_grads`), then Adam.
         noise = self._noise(batch.obs.shape[0])
         grads, stats = self._critic_step(*batch, noise)
         adam_step(self.critic_optimizer, grads)
@@ -100,6 +109,7 @@ class TD3Agent:
         if self.updates % self.cfg.policy_delay != 0:
             return
 
+        # Actor: gradients of the actor loss (see `_actor_grads`), then Adam.
         grads, actor_loss = self._actor_step(batch.obs)
         adam_step(self.actor_optimizer, grads)
         self.stats.add_actor(actor_loss)
@@ -201,14 +211,7 @@ class TD3Agent:
     def _first_call(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         """Compile `fn` on its first call, timing it into `compile_seconds`; if compiling
         fails, warn once and run the whole update eagerly from then on."""
-        import os
-
-        opts = (
-            {"guard_filter_fn": getattr(torch.compiler, os.environ["TD3_GF"])}
-            if os.environ.get("TD3_GF")
-            else None
-        )
-        compiled = torch.compile(fn, dynamic=False, options=opts)
+        compiled = torch.compile(fn, dynamic=False)
 
         def first(*args: Any) -> Any:
             start = time.perf_counter()
