@@ -42,6 +42,8 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
+from td3lab.logging import atomic_write_text
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
@@ -259,9 +261,9 @@ def worker_update(a: argparse.Namespace) -> dict[str, Any]:
 
 # ---------------------------------------------------------------- 3. end to end
 def td3lab_end_to_end(
-    precision: str, compiled: bool, a: argparse.Namespace, tmp: Path
+    precision: str, compiled: bool, a: argparse.Namespace, tmp: Path, train_freq: int = 1
 ) -> dict[str, Any]:
-    out = tmp / f"e2e-{precision}-{compiled}"
+    out = tmp / f"e2e-{precision}-{compiled}-{train_freq}"
     total = a.learning_starts + a.e2e_steps
     cmd = [
         sys.executable, "-m", "td3lab", "train", "--algo", "td3", "--env", "BipedalWalker-v3",
@@ -273,6 +275,7 @@ def td3lab_end_to_end(
         "--set", "eval_episodes=0",
         "--set", "checkpoint_every=0",
         "--set", f"log_every={a.e2e_window}",
+        "--set", f"train_freq={train_freq}",
     ]  # fmt: skip
     if a.threads:
         cmd += ["--threads", str(a.threads)]
@@ -290,6 +293,7 @@ def td3lab_end_to_end(
         run = json.load(f)
     return {
         "mode": mode_name(precision, compiled),
+        "train_freq": train_freq,
         "steps_per_s": rate_summary(steady),
         "steps_per_s_overall": (marks[-1][0] - marks[0][0]) / (marks[-1][1] - marks[0][1]),
         "first_window_s": marks[0][1],
@@ -601,6 +605,9 @@ def main() -> int:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--skip-sb3", action="store_true", help="do not run stable-baselines3")
+    p.add_argument(
+        "--train-freq", type=int, default=16, help="train_freq of the deviating end-to-end run"
+    )
     p.add_argument("--out", type=Path, default=RESULTS, help="folder for the results")
     a = p.parse_args()
     quick = a.quick
@@ -668,21 +675,28 @@ def main() -> int:
         (m for m in modes if m[0] == "fp32"),
         key=lambda m: td3[mode_name(*m)]["updates_per_s"]["median"],
     )
-    runs = {"default": default_mode(a.device), "fastest": fastest, "fastest fp32": fastest_fp32}
+    # (precision, compile, train_freq); train_freq > 1 deviates from one update per step.
+    k = a.train_freq
+    runs = {
+        "default": (*default_mode(a.device), 1),
+        "fastest": (*fastest, 1),
+        "fastest fp32": (*fastest_fp32, 1),
+        f"fastest, train_freq={k} (deviation)": (*fastest, k),
+    }
     print("bench: end to end", flush=True)
     probe = Neighbours()
     e2e: dict[str, Any] = {}
-    done: dict[tuple[str, bool], dict[str, Any]] = {}
+    done: dict[tuple[str, bool, int], dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="td3lab-bench-") as tmp:
-        for name, mode in runs.items():
-            if mode not in done:
-                done[mode] = td3lab_end_to_end(*mode, a, Path(tmp))
+        for name, run in runs.items():
+            if run not in done:
+                done[run] = td3lab_end_to_end(*run[:2], a, Path(tmp), train_freq=run[2])
                 print(
-                    f"bench:   td3lab {mode_name(*mode):13s} "
-                    f"{done[mode]['steps_per_s']['median']:7.1f} steps/s",
+                    f"bench:   td3lab {mode_name(*run[:2]):13s} train_freq {run[2]:<3d}"
+                    f"{done[run]['steps_per_s']['median']:7.1f} steps/s",
                     flush=True,
                 )
-            e2e[f"{name} ({mode_name(*mode)})"] = done[mode]
+            e2e[f"{name} ({mode_name(*run[:2])})"] = done[run]
     sb3 = sb3_end_to_end(a)
     if "skipped" not in sb3:
         print(f"bench:   sb3                   {sb3['steps_per_s']['median']:7.1f} steps/s")
@@ -722,9 +736,9 @@ def main() -> int:
 
     a.out.mkdir(parents=True, exist_ok=True)
     stem = a.out / f"{result['date']}-{platform.node()}{'-quick' if quick else ''}"
-    stem.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     md = markdown(result)
-    stem.with_suffix(".md").write_text(md)
+    atomic_write_text(stem.with_suffix(".json"), json.dumps(result, indent=2) + "\n")
+    atomic_write_text(stem.with_suffix(".md"), md)
     print(md)
     print("ratios td3lab/sb3: " + (", ".join(f"{k} {v:.2f}×" for k, v in
           ratios["td3lab_vs_sb3"].items()) or "no sb3 run"))  # fmt: skip

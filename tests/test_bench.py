@@ -38,6 +38,7 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
     runs = result["end_to_end"]["td3lab"]
     assert any(name.startswith("default") for name in runs)
     assert all(e["steps_per_s"]["median"] > 0 for e in runs.values())
+    assert {e["train_freq"] for e in runs.values()} == {1, 16}  # the paper's loop, and K = 16
     sb3 = result["end_to_end"]["sb3"]
     assert "skipped" in sb3 or sb3["steps_per_s"]["median"] > 0
     for mem in result["memory"].values():

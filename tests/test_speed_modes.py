@@ -12,7 +12,14 @@ import torch
 
 from td3lab import agent as agent_module
 from td3lab import checkpoint as ckpt
-from td3lab.agent import TD3Agent, adam_step, compiler_missing, resolve_precision, speed_modes
+from td3lab.agent import (
+    TD3Agent,
+    adam_state,
+    adam_step,
+    compiler_missing,
+    resolve_precision,
+    speed_modes,
+)
 from td3lab.buffer import Batch
 from td3lab.config import Config, resolve
 from td3lab.trainer import Trainer
@@ -33,8 +40,8 @@ def mode_sets(mode):
     return [f"precision='{mode[0]}'", f"compile={'true' if mode[1] else 'false'}"]
 
 
-def make_agent(preset, mode):
-    cfg = resolve(algo=preset, sets=["network.hidden=[64,48]", *mode_sets(mode)])
+def make_agent(preset, mode, *sets):
+    cfg = resolve(algo=preset, sets=["network.hidden=[64,48]", *mode_sets(mode), *sets])
     torch.manual_seed(0)
     return TD3Agent(cfg, OBS, ACT, torch.device("cpu"))
 
@@ -65,9 +72,9 @@ def moments(optimizer):
 def test_every_mode_computes_the_fp32_eager_update(preset, mode):
     grad_tol, stat_tol = TOLERANCE[mode[0]]
     ref, other = make_agent(preset, ("fp32", False)), make_agent(preset, mode)
-    # The actor's gradient from the same weights (the stage `update` runs after the critics').
+    # The actor's gradient from the same weights, at this precision (eagerly).
     (g_ref, loss_ref), (g_other, loss_other) = (
-        a._actor_step(fixed_batch().obs) for a in (ref, other)
+        a._actor_grads(fixed_batch().obs) for a in (ref, other)
     )
     assert relative(g_other, g_ref) < grad_tol
     assert abs(loss_other - loss_ref) <= stat_tol * abs(loss_ref)
@@ -76,6 +83,17 @@ def test_every_mode_computes_the_fp32_eager_update(preset, mode):
         a.update(fixed_batch())
     assert other.compiled == (mode[1] and COMPILER)
     assert relative(moments(other.critic_optimizer), moments(ref.critic_optimizer)) < grad_tol
+    # The update's other form, with the actor step, from the same weights: the actor's
+    # moments too. The critics barely move here (critic_lr 1e-12), so that the actor's gradient
+    # is taken through the same critic: with batch norm, the critics' hidden biases get
+    # numerically zero gradients, which Adam turns into ±lr steps of rounding-noise sign.
+    full = ("policy_delay=1", "critic_lr=1e-12")
+    full_ref, full_other = (make_agent(preset, m, *full) for m in (("fp32", False), mode))
+    for a in (full_ref, full_other):
+        a.update(fixed_batch())
+    for name in ("actor_optimizer", "critic_optimizer"):
+        ours, theirs = getattr(full_other, name), getattr(full_ref, name)
+        assert relative(moments(ours), moments(theirs)) < grad_tol, name
     r, o = ref.stats.read(ref.cfg.n_critics), other.stats.read(ref.cfg.n_critics)
     for key, value in r.items():
         if value is not None:
@@ -85,30 +103,35 @@ def test_every_mode_computes_the_fp32_eager_update(preset, mode):
     for k in range(1, 4):
         for a in (ref, other):
             a.update(fixed_batch(k))
+    steps = ref.updates
     assert other.actor_updates == ref.actor_updates >= 2
     for name, net in ref.networks().items():
         for x, y in zip(net.parameters(), other.networks()[name].parameters(), strict=True):
             assert torch.isfinite(y).all()
-            assert (x - y).abs().max() <= 2 * 4 * 1e-3 + 1e-6, name
+            assert (x - y).abs().max() <= 2 * steps * 1e-3 + 1e-6, name
 
 
-def test_adam_step_is_torch_adam_fused():
+@pytest.mark.parametrize("written_out", [False, True], ids=["fused-kernel", "written-out"])
+def test_adam_step_is_torch_adam(monkeypatch, written_out):
+    # written_out: the arithmetic that compiled graphs use, run eagerly here.
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: written_out)
     torch.manual_seed(0)
     params = [torch.nn.Parameter(torch.randn(3, 5)), torch.nn.Parameter(torch.randn(5))]
     twins = [torch.nn.Parameter(p.detach().clone()) for p in params]
-    ours, torchs = torch.optim.Adam(params, fused=True), torch.optim.Adam(twins, fused=True)
-    for _ in range(3):
+    ours, torchs = torch.optim.Adam(params, lr=0.01), torch.optim.Adam(twins, lr=0.01, fused=True)
+    for _ in range(5):
         grads = [torch.randn_like(p) for p in params]
-        adam_step(ours, tuple(grads))
+        adam_step(adam_state(ours), tuple(grads))
         for p, g in zip(twins, grads, strict=True):
             p.grad = g.clone()
         torchs.step()
+    close = torch.equal if not written_out else (lambda a, b: torch.allclose(a, b, 1e-6, 1e-7))
     for a, b in zip(params, twins, strict=True):
-        assert torch.equal(a, b)
+        assert close(a, b)
     assert ours.state_dict()["state"].keys() == torchs.state_dict()["state"].keys()
     for s, t in zip(ours.state.values(), torchs.state.values(), strict=True):
         for key in ("step", "exp_avg", "exp_avg_sq"):
-            assert torch.equal(s[key], t[key]), key
+            assert close(s[key], t[key]), key
 
 
 def test_compile_flag_off_means_eager():
@@ -248,6 +271,27 @@ def test_resume_is_exact_in_the_fastest_mode(tmp_path):
         path.unlink()
     resumed = Trainer.resume(cut, progress=False)
     assert resumed.step == 250
+    resumed.run()
+    for f in ("episodes.csv", "evals.csv", "train.csv"):
+        assert rows(tmp_path / "full" / f) == rows(cut / f), f
+    assert_same_networks(full.agent, resumed.agent)
+
+
+def test_train_freq_batches_updates_and_resumes_exactly(tmp_path):
+    # train_freq K: K updates back to back every K steps; a checkpoint between two rounds
+    # (252 is not a multiple of 8) resumes into the same run.
+    mode, fields = ("bf16", True), {"train_freq": 8, "checkpoint_every": 252}
+    full = tiny_run(tmp_path / "full", mode, keep_checkpoints=5, **fields)
+    assert full.agent.updates == (600 // 8 - 100 // 8 + (100 % 8 == 0)) * 8
+    assert [int(r["updates"]) for r in rows(tmp_path / "full" / "train.csv")] == [
+        50 * i for i in range(1, full.agent.updates // 50 + 1)
+    ]
+    cut = tmp_path / "cut"
+    tiny_run(cut, mode, keep_checkpoints=5, **fields)
+    for path in ckpt.list_checkpoints(cut)[1:]:  # back to the checkpoint at step 252
+        path.unlink()
+    resumed = Trainer.resume(cut, progress=False)
+    assert resumed.step == 252
     resumed.run()
     for f in ("episodes.csv", "evals.csv", "train.csv"):
         assert rows(tmp_path / "full" / f) == rows(cut / f), f

@@ -10,10 +10,11 @@ Two config fields change how the update is computed, never what it computes
   autocast; weights, gradients, Adam's state, the networks' output layers, the targets and
   the losses stay float32. `auto` (the default) is bf16 where the device multiplies
   bfloat16 matrices natively, else fp32: `TD3Agent.precision` says which.
-- `compile`: each of the update's two stages (critics; actor) is one function, loss and
-  gradients, that `torch.compile` turns into one graph; Adam's fused kernels and the soft
-  update run as they are. Where no compiler is found, or compiling fails, the update runs
-  eagerly after one warning line.
+- `compile`: the update has two forms, a critic step and a critic step followed by the
+  actor and target step; each is one function, from the batch to the new weights (losses,
+  gradients, Adam, soft update, logged statistics), that `torch.compile` turns into one
+  graph. Where no compiler is found, or compiling fails, the update runs eagerly after one
+  warning line.
 
 The random target-smoothing noise is drawn eagerly from the agent's generator before each
 stage, so every mode consumes the same random stream.
@@ -26,7 +27,7 @@ import copy
 import sys
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -73,8 +74,8 @@ class TD3Agent:
         self.precision = resolve_precision(cfg.precision, device)  # fp32 or bf16
         self.compiled = False  # True once the update runs as compiled graphs
         self.compile_seconds = 0.0  # wall time of the compiled stages' first calls
-        self._critic_step: Callable[..., Any] = self._critic_grads
-        self._actor_step: Callable[..., Any] = self._actor_grads
+        self._critic_step: Callable[..., Any] = self._critics_update
+        self._full_step: Callable[..., Any] = self._full_update
         if cfg.compile:
             self._compile()
 
@@ -100,24 +101,17 @@ class TD3Agent:
 
     def update(self, batch: Batch) -> None:
         """One critic update and, every `policy_delay` updates, one actor and target update."""
-        # Critics: gradients of the critic loss (see `_critic_grads`), then Adam.
         noise = self._noise(batch.obs.shape[0])
-        grads, stats = self._critic_step(*batch, noise)
-        adam_step(self.critic_optimizer, grads)
-        self.stats.add_critic(stats)
+        critic_adam = adam_state(self.critic_optimizer)
         self.updates += 1
         if self.updates % self.cfg.policy_delay != 0:
-            return
-
-        # Actor: gradients of the actor loss (see `_actor_grads`), then Adam.
-        grads, actor_loss = self._actor_step(batch.obs)
-        adam_step(self.actor_optimizer, grads)
-        self.stats.add_actor(actor_loss)
-        self.actor_updates += 1
-
-        # Targets: Polyak average of the weights, copy of the batch-norm statistics.
-        soft_update(self.actor_target, self.actor, self.cfg.tau)
-        soft_update(self.critics_target, self.critics, self.cfg.tau)
+            self._critic_step(*batch, noise, critic_adam, self.stats.sums)
+        else:
+            actor_adam = adam_state(self.actor_optimizer)
+            self._full_step(*batch, noise, critic_adam, actor_adam, self.stats.sums)
+            self.actor_updates += 1
+            self.stats.n_actor += 1
+        self.stats.n_critic += 1
 
     def networks(self) -> dict[str, nn.Module]:
         return {
@@ -127,9 +121,46 @@ class TD3Agent:
             "critics_target": self.critics_target,
         }
 
-    # ------------------------------------------------------------ the two stages
-    # Each returns the gradients of its loss: the part of the update that torch.compile
-    # makes one graph of. The Adam steps and the soft update run as they are, fused kernels.
+    # ------------------------------------------------------------ the update's two forms
+    # A critic step, and a critic step followed by the actor and target step: each is one
+    # function, from the batch to the new weights, that torch.compile makes one graph of.
+    def _critics_update(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminated: torch.Tensor,
+        noise: torch.Tensor | None,
+        adam: AdamState,
+        sums: torch.Tensor,
+    ) -> None:
+        grads, stats = self._critic_grads(obs, actions, rewards, next_obs, terminated, noise)
+        adam_step(adam, grads)
+        with torch.no_grad():
+            sums[:3] += stats
+
+    def _full_update(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminated: torch.Tensor,
+        noise: torch.Tensor | None,
+        critic_adam: AdamState,
+        actor_adam: AdamState,
+        sums: torch.Tensor,
+    ) -> None:
+        self._critics_update(obs, actions, rewards, next_obs, terminated, noise, critic_adam, sums)
+        grads, actor_loss = self._actor_grads(obs)
+        adam_step(actor_adam, grads)
+        with torch.no_grad():
+            sums[3] += actor_loss
+        # Targets: Polyak average of the weights, copy of the batch-norm statistics.
+        soft_update(self.actor_target, self.actor, self.cfg.tau)
+        soft_update(self.critics_target, self.critics, self.cfg.tau)
+
     def _critic_grads(
         self,
         obs: torch.Tensor,
@@ -205,8 +236,8 @@ class TD3Agent:
         if hasattr(torch._dynamo.config, "trace_autograd_ops"):
             torch._dynamo.config.trace_autograd_ops = True
         self.compiled = True
-        self._critic_step = self._first_call("_critic_step", self._critic_grads)
-        self._actor_step = self._first_call("_actor_step", self._actor_grads)
+        self._critic_step = self._first_call("_critic_step", self._critics_update)
+        self._full_step = self._first_call("_full_step", self._full_update)
 
     def _first_call(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         """Compile `fn` on its first call, timing it into `compile_seconds`; if compiling
@@ -221,7 +252,7 @@ class TD3Agent:
                 first_line = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
                 warn_once(f"torch.compile failed ({first_line}); the update runs eagerly")
                 self.compiled = False
-                self._critic_step, self._actor_step = self._critic_grads, self._actor_grads
+                self._critic_step, self._full_step = self._critics_update, self._full_update
                 return fn(*args)
             self.compile_seconds += time.perf_counter() - start
             setattr(self, name, compiled)
@@ -279,32 +310,72 @@ def warn_once(message: str) -> None:
         print(f"td3lab: warning: {message}", file=sys.stderr, flush=True)
 
 
-@torch.no_grad()
-def adam_step(optimizer: torch.optim.Adam, grads: tuple[torch.Tensor, ...]) -> None:
-    """What `optimizer.step()` computes for torch.optim.Adam(fused=True), given the gradients
-    instead of reading `.grad`, and without the ~130 µs of Python around its two kernels.
-    The state is the optimizer's own (created as Adam creates it where missing), so
-    checkpoints save and load the optimizer as before."""
+class AdamState(NamedTuple):
+    """One Adam optimizer's tensors for one step, passed to the update as arguments."""
+
+    params: list[torch.Tensor]
+    exp_avgs: list[torch.Tensor]
+    exp_avg_sqs: list[torch.Tensor]
+    steps: list[torch.Tensor]
+    lr: float
+    betas: tuple[float, float]
+    eps: float
+    # This step's lr / (1 − β1^t) and √(1 − β2^t), computed before the step as a tensor,
+    # so that a compiled graph neither recompiles for a new t nor recomputes powers per element.
+    corrections: torch.Tensor
+
+
+def adam_state(optimizer: torch.optim.Adam) -> AdamState:
+    """The tensors of torch.optim.Adam's own state (created as Adam creates them where
+    missing), so that checkpoints save and load the optimizer as before."""
     (group,) = optimizer.param_groups
+    assert not group["amsgrad"] and not group["maximize"] and group["weight_decay"] == 0
     params = group["params"]
-    exp_avgs, exp_avg_sqs, steps = [], [], []
     for p in params:
         state = optimizer.state[p]
         if not state:
             state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
             state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        exp_avgs.append(state["exp_avg"])
-        exp_avg_sqs.append(state["exp_avg_sq"])
-        steps.append(state["step"])
+    states = [optimizer.state[p] for p in params]
     beta1, beta2 = group["betas"]
-    torch._foreach_add_(steps, 1)
-    torch._fused_adam_(
-        params, list(grads), exp_avgs, exp_avg_sqs, [], steps,
-        amsgrad=group["amsgrad"], lr=group["lr"], beta1=beta1, beta2=beta2,
-        weight_decay=group["weight_decay"], eps=group["eps"], maximize=group["maximize"],
-        grad_scale=None, found_inf=None,
-    )  # fmt: skip
+    t = float(states[0]["step"]) + 1
+    corrections = torch.tensor(
+        [group["lr"] / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=params[0].device
+    )
+    return AdamState(
+        params,
+        [s["exp_avg"] for s in states],
+        [s["exp_avg_sq"] for s in states],
+        [s["step"] for s in states],
+        group["lr"],
+        (beta1, beta2),
+        group["eps"],
+        corrections,
+    )
+
+
+@torch.no_grad()
+def adam_step(adam: AdamState, grads: tuple[torch.Tensor, ...]) -> None:
+    """One step of torch.optim.Adam given the gradients instead of reading `.grad`.
+
+    Eagerly it is torch's fused Adam kernel itself, without the ~130 µs of Python of
+    `optimizer.step()`. Under torch.compile it is the same arithmetic written out, which
+    Inductor fuses with the gradients' float32 casts, in the update's graph."""
+    beta1, beta2 = adam.betas
+    torch._foreach_add_(adam.steps, 1)
+    if not torch.compiler.is_compiling():
+        torch._fused_adam_(
+            adam.params, list(grads), adam.exp_avgs, adam.exp_avg_sqs, [], adam.steps,
+            amsgrad=False, lr=adam.lr, beta1=beta1, beta2=beta2, weight_decay=0.0,
+            eps=adam.eps, maximize=False, grad_scale=None, found_inf=None,
+        )  # fmt: skip
+        return
+    step_size, bias_correction2_sqrt = adam.corrections[0], adam.corrections[1]
+    for p, g, m, v in zip(adam.params, grads, adam.exp_avgs, adam.exp_avg_sqs, strict=True):
+        m.lerp_(g, 1 - beta1)
+        v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+        p.sub_(step_size * m / (v.sqrt() / bias_correction2_sqrt + adam.eps))
 
 
 @torch.no_grad()
@@ -328,17 +399,6 @@ class UpdateStats:
         self.sums = z  # critic_loss, q_mean, disagreement, actor_loss, (unused)
         self.n_critic = 0
         self.n_actor = 0
-
-    @torch.no_grad()
-    def add_critic(self, values: torch.Tensor) -> None:
-        """`values`: (critic loss, mean Q, critic disagreement) of one update."""
-        self.sums[:3] += values
-        self.n_critic += 1
-
-    @torch.no_grad()
-    def add_actor(self, actor_loss: torch.Tensor) -> None:
-        self.sums[3] += actor_loss
-        self.n_actor += 1
 
     def read(self, n_critics: int) -> dict[str, float | None]:
         s = self.sums.tolist()

@@ -51,6 +51,12 @@ class Config:
     learning_starts: int = _help(
         "steps of uniformly random actions before learning", default=10_000
     )
+    train_freq: int = _help(
+        "environment steps between rounds of updates; each round runs train_freq updates "
+        "back to back, so still one update per step. 1 is the paper's loop; more is a "
+        "deviation from it that runs faster on a CPU (docs/speed.md)",
+        default=1,
+    )
     n_critics: int = _help("number N of critics; the target takes the min over all N", default=2)
     policy_delay: int = _help("critic updates per actor and target update", default=2)
     target_policy_noise: float = _help("σ of the target smoothing noise (0: none)", default=0.2)
@@ -224,6 +230,7 @@ def validate(cfg: Config) -> None:
         (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
         (cfg.total_steps >= 1, "total_steps must be positive"),
         (cfg.learning_starts >= 0, "learning_starts must be >= 0"),
+        (cfg.train_freq >= 1, "train_freq must be at least 1"),
         (cfg.actor_lr > 0, "actor_lr must be positive"),
         (cfg.critic_lr > 0, "critic_lr must be positive"),
         (cfg.batch_size >= 1, "batch_size must be positive"),

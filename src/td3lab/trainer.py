@@ -164,10 +164,13 @@ class Trainer:
                     self._begin_episode()
                     bar.set_postfix_str(self._postfix(), refresh=False)
 
-                # Learn: one update per environment step once past the random phase.
-                if self.step >= cfg.learning_starts:
-                    agent.update(buffer.sample(cfg.batch_size))
-                    if agent.updates % cfg.log_every == 0:
+                # Learn: one update per environment step once past the random phase
+                # (with train_freq K > 1: K updates back to back every K steps).
+                if self.step >= cfg.learning_starts and self.step % cfg.train_freq == 0:
+                    for _ in range(cfg.train_freq):
+                        agent.update(buffer.sample(cfg.batch_size))
+                        if agent.updates % cfg.log_every != 0:
+                            continue
                         now = time.perf_counter()
                         row = {
                             "step": self.step,
@@ -286,6 +289,9 @@ class Trainer:
                 "device": str(self.device),
                 "device_name": _device_name(self.device),
                 "threads": torch.get_num_threads(),
+                "precision": self.agent.precision,
+                "compiled": self.agent.compiled,
+                "compile_seconds": round(self.agent.compile_seconds, 3),
                 "torch_version": torch.__version__,
                 "td3lab_version": td3lab.__version__,
                 "best_eval_return": best[0] if best else None,
