@@ -262,40 +262,35 @@ def test_same_seed_same_run_in_every_mode(tmp_path, mode):
     assert_same_networks(a.agent, b.agent)
 
 
-def test_resume_is_exact_in_the_fastest_mode(tmp_path):
-    mode = ("bf16", True)
-    full = tiny_run(tmp_path / "full", mode, checkpoint_every=250, keep_checkpoints=5)
+def assert_resumes_exactly(tmp_path, mode, at, **fields):
+    """A run cut back to its checkpoint at step `at` and resumed equals the uninterrupted run."""
+    fields = {"keep_checkpoints": 5, **fields}
+    full = tiny_run(tmp_path / "full", mode, **fields)
     cut = tmp_path / "cut"
-    tiny_run(cut, mode, checkpoint_every=250, keep_checkpoints=5)
-    for path in ckpt.list_checkpoints(cut)[1:]:  # back to the checkpoint at step 250
+    tiny_run(cut, mode, **fields)
+    for path in ckpt.list_checkpoints(cut)[1:]:  # back to the first checkpoint
         path.unlink()
     resumed = Trainer.resume(cut, progress=False)
-    assert resumed.step == 250
+    assert resumed.step == at
     resumed.run()
     for f in ("episodes.csv", "evals.csv", "train.csv"):
         assert rows(tmp_path / "full" / f) == rows(cut / f), f
     assert_same_networks(full.agent, resumed.agent)
+    return full
+
+
+def test_resume_is_exact_in_the_fastest_mode(tmp_path):
+    assert_resumes_exactly(tmp_path, ("bf16", True), 250, checkpoint_every=250)
 
 
 def test_train_freq_batches_updates_and_resumes_exactly(tmp_path):
     # train_freq K: K updates back to back every K steps; a checkpoint between two rounds
     # (252 is not a multiple of 8) resumes into the same run.
-    mode, fields = ("bf16", True), {"train_freq": 8, "checkpoint_every": 252}
-    full = tiny_run(tmp_path / "full", mode, keep_checkpoints=5, **fields)
-    assert full.agent.updates == (600 // 8 - 100 // 8 + (100 % 8 == 0)) * 8
+    full = assert_resumes_exactly(tmp_path, ("bf16", True), 252, train_freq=8, checkpoint_every=252)
+    assert full.agent.updates == (600 // 8 - 100 // 8) * 8
     assert [int(r["updates"]) for r in rows(tmp_path / "full" / "train.csv")] == [
         50 * i for i in range(1, full.agent.updates // 50 + 1)
     ]
-    cut = tmp_path / "cut"
-    tiny_run(cut, mode, keep_checkpoints=5, **fields)
-    for path in ckpt.list_checkpoints(cut)[1:]:  # back to the checkpoint at step 252
-        path.unlink()
-    resumed = Trainer.resume(cut, progress=False)
-    assert resumed.step == 252
-    resumed.run()
-    for f in ("episodes.csv", "evals.csv", "train.csv"):
-        assert rows(tmp_path / "full" / f) == rows(cut / f), f
-    assert_same_networks(full.agent, resumed.agent)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -105,10 +105,10 @@ class TD3Agent:
         critic_adam = adam_state(self.critic_optimizer)
         self.updates += 1
         if self.updates % self.cfg.policy_delay != 0:
-            self._critic_step(*batch, noise, critic_adam, self.stats.sums)
+            self._critic_step(batch, noise, critic_adam, self.stats.sums)
         else:
             actor_adam = adam_state(self.actor_optimizer)
-            self._full_step(*batch, noise, critic_adam, actor_adam, self.stats.sums)
+            self._full_step(batch, noise, critic_adam, actor_adam, self.stats.sums)
             self.actor_updates += 1
             self.stats.n_actor += 1
         self.stats.n_critic += 1
@@ -125,35 +125,23 @@ class TD3Agent:
     # A critic step, and a critic step followed by the actor and target step: each is one
     # function, from the batch to the new weights, that torch.compile makes one graph of.
     def _critics_update(
-        self,
-        obs: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_obs: torch.Tensor,
-        terminated: torch.Tensor,
-        noise: torch.Tensor | None,
-        adam: AdamState,
-        sums: torch.Tensor,
+        self, batch: Batch, noise: torch.Tensor | None, adam: AdamState, sums: torch.Tensor
     ) -> None:
-        grads, stats = self._critic_grads(obs, actions, rewards, next_obs, terminated, noise)
+        grads, stats = self._critic_grads(*batch, noise)
         adam_step(adam, grads)
         with torch.no_grad():
             sums[:3] += stats
 
     def _full_update(
         self,
-        obs: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_obs: torch.Tensor,
-        terminated: torch.Tensor,
+        batch: Batch,
         noise: torch.Tensor | None,
         critic_adam: AdamState,
         actor_adam: AdamState,
         sums: torch.Tensor,
     ) -> None:
-        self._critics_update(obs, actions, rewards, next_obs, terminated, noise, critic_adam, sums)
-        grads, actor_loss = self._actor_grads(obs)
+        self._critics_update(batch, noise, critic_adam, sums)
+        grads, actor_loss = self._actor_grads(batch.obs)
         adam_step(actor_adam, grads)
         with torch.no_grad():
             sums[3] += actor_loss
