@@ -300,6 +300,25 @@ def test_checkpoint_of_another_network_spec(tmp_path, reference):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+def test_checkpoint_asking_for_another_optimizer(tmp_path, reference):
+    # The update steps plain Adam; a file whose optimizer settings say amsgrad is refused.
+    import json
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    loaded = ckpt.read(ckpt.list_checkpoints(reference)[-1])
+    metadata = dict(loaded.metadata)
+    state = json.loads(metadata["state"])
+    state["optimizer_groups"]["critic"][0]["amsgrad"] = True
+    metadata["state"] = json.dumps(state)
+    ckpt.write(run / "checkpoints" / "step-000009999.safetensors", dict(loaded.tensors), metadata)
+    (run / "run.json").write_text((run / "run.json").read_text().replace("finished", "running"))
+    r = run_cli("train", "--resume", str(run))
+    assert r.returncode == 2 and "not plain Adam" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
 def test_exported_policy_loads_with_the_documented_snippet(tmp_path):
     import re
 

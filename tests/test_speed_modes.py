@@ -121,7 +121,7 @@ def test_adam_step_is_torch_adam(monkeypatch, written_out):
     ours, torchs = torch.optim.Adam(params, lr=0.01), torch.optim.Adam(twins, lr=0.01, fused=True)
     for _ in range(5):
         grads = [torch.randn_like(p) for p in params]
-        adam_step(adam_state(ours), tuple(grads))
+        adam_step(adam_state(ours, compiled=written_out), tuple(grads))
         for p, g in zip(twins, grads, strict=True):
             p.grad = g.clone()
         torchs.step()

@@ -102,12 +102,12 @@ class TD3Agent:
     def update(self, batch: Batch) -> None:
         """One critic update and, every `policy_delay` updates, one actor and target update."""
         noise = self._noise(batch.obs.shape[0])
-        critic_adam = adam_state(self.critic_optimizer)
+        critic_adam = adam_state(self.critic_optimizer, self.compiled)
         self.updates += 1
         if self.updates % self.cfg.policy_delay != 0:
             self._critic_step(batch, noise, critic_adam, self.stats.sums)
         else:
-            actor_adam = adam_state(self.actor_optimizer)
+            actor_adam = adam_state(self.actor_optimizer, self.compiled)
             self._full_step(batch, noise, critic_adam, actor_adam, self.stats.sums)
             self.actor_updates += 1
             self.stats.n_actor += 1
@@ -308,16 +308,18 @@ class AdamState(NamedTuple):
     lr: float
     betas: tuple[float, float]
     eps: float
-    # This step's lr / (1 − β1^t) and √(1 − β2^t), computed before the step as a tensor,
-    # so that a compiled graph neither recompiles for a new t nor recomputes powers per element.
-    corrections: torch.Tensor
+    # For a compiled step: this step's lr / (1 − β1^t) and √(1 − β2^t), computed before the
+    # step as a tensor, so that the graph neither recompiles for a new t nor recomputes powers
+    # per element. None for an eager step, where torch's fused kernel computes them.
+    corrections: torch.Tensor | None
 
 
-def adam_state(optimizer: torch.optim.Adam) -> AdamState:
+def adam_state(optimizer: torch.optim.Adam, compiled: bool) -> AdamState:
     """The tensors of torch.optim.Adam's own state (created as Adam creates them where
-    missing), so that checkpoints save and load the optimizer as before."""
+    missing), so that checkpoints save and load the optimizer as before. Plain Adam only
+    (no amsgrad, maximize or weight decay): `TD3Agent` builds it so, and
+    `checkpoint.load_optimizer` refuses anything else."""
     (group,) = optimizer.param_groups
-    assert not group["amsgrad"] and not group["maximize"] and group["weight_decay"] == 0
     params = group["params"]
     for p in params:
         state = optimizer.state[p]
@@ -327,10 +329,12 @@ def adam_state(optimizer: torch.optim.Adam) -> AdamState:
             state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
     states = [optimizer.state[p] for p in params]
     beta1, beta2 = group["betas"]
-    t = float(states[0]["step"]) + 1
-    corrections = torch.tensor(
-        [group["lr"] / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=params[0].device
-    )
+    corrections = None
+    if compiled:
+        t = float(states[0]["step"]) + 1
+        corrections = torch.tensor(
+            [group["lr"] / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=params[0].device
+        )
     return AdamState(
         params,
         [s["exp_avg"] for s in states],

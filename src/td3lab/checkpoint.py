@@ -156,6 +156,9 @@ def load_optimizer(
     try:
         for g in groups:
             g["betas"] = tuple(g["betas"])
+        # td3lab's update steps plain Adam (agent.adam_step): a file asking for more is not ours.
+        if any(g.get("amsgrad") or g.get("maximize") or g.get("weight_decay") for g in groups):
+            raise UsageError(f"{loaded.path}: optimizer '{name}' is not plain Adam")
         optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (ValueError, KeyError, TypeError) as e:
         raise UsageError(f"{loaded.path}: optimizer '{name}' does not match ({e})") from None
