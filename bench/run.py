@@ -48,7 +48,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
 SB3_VENV = HERE / ".venv-sb3"
-SB3_PACKAGES = ["torch==2.13.0", "stable-baselines3==2.9.2", "gymnasium[box2d]"]
+SB3_REQUIREMENTS = HERE / "sb3-requirements.txt"  # every package of bench/.venv-sb3, pinned
 PRESETS = ("ddpg", "td3", "td3-3c", "td3-new-layers")
 OBS_DIM, ACT_DIM = 24, 4  # BipedalWalker-v3
 BATCH = 256
@@ -92,12 +92,20 @@ def rate_summary(rates: list[float]) -> dict[str, Any]:
     }
 
 
-def child(args: list[str], timeout: float, env: dict[str, str] | None = None) -> dict[str, Any]:
-    """Run `python bench/run.py <worker> ...` in its own process; its last line is JSON."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), *args]
+def run_process(
+    cmd: list[str], timeout: float, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    """Run `cmd` from the repository root, its output captured; a failure raises with the
+    end of its stderr."""
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
     if p.returncode != 0:
-        raise RuntimeError(f"{' '.join(args)} failed:\n{p.stderr[-3000:]}")
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed:\n{p.stderr[-3000:]}")
+    return p
+
+
+def child(args: list[str], timeout: float, env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run `python bench/run.py <worker> ...` in its own process; its last line is JSON."""
+    p = run_process([sys.executable, str(Path(__file__).resolve()), *args], timeout, env)
     out = json.loads(p.stdout.strip().splitlines()[-1])
     warnings = [line for line in p.stderr.splitlines() if "warning" in line.lower()]
     if warnings:
@@ -280,9 +288,7 @@ def td3lab_end_to_end(
     if a.threads:
         cmd += ["--threads", str(a.threads)]
     started = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    if p.returncode != 0:
-        raise RuntimeError(f"td3lab train failed:\n{p.stderr[-3000:]}")
+    p = run_process(cmd, 600)
     with open(out / "train.csv") as f:
         rows = list(csv.DictReader(f))
     # train.csv has a row every `log_every` updates: step and wall time. The first window
@@ -313,7 +319,16 @@ def sb3_python(create: bool) -> Path | None:
     print("bench: creating bench/.venv-sb3 (stable-baselines3 for comparison only)", flush=True)
     subprocess.run([sys.executable, "-m", "venv", str(SB3_VENV)], check=True)
     subprocess.run(
-        [str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", *SB3_PACKAGES],
+        [
+            str(py),
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+            "-r",
+            str(SB3_REQUIREMENTS),
+        ],  # fmt: skip
         check=True,
     )
     return py
@@ -330,9 +345,7 @@ def sb3_end_to_end(a: argparse.Namespace) -> dict[str, Any]:
     if a.threads:
         cmd += ["--threads", str(a.threads)]
     started = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    if p.returncode != 0:
-        raise RuntimeError(f"sb3 failed:\n{p.stderr[-3000:]}")
+    p = run_process(cmd, 600)
     r = json.loads(p.stdout.strip().splitlines()[-1])
     return {
         "steps_per_s": rate_summary(r["window_steps_per_s"]),

@@ -1,3 +1,4 @@
+import csv
 import os
 import subprocess
 import sys
@@ -23,6 +24,23 @@ SMALL = [
     "--set",
     "log_every=50",
 ]
+
+
+# Real learning on Pendulum-v1 with small networks (tests/test_learning.py and the same
+# test in every speed mode, tests/test_speed_modes.py).
+PENDULUM_SMALL = [
+    "network.hidden=[64,64]",
+    "learning_starts=1000",
+    "buffer_size=20000",
+    "eval_every=5000",
+    "eval_episodes=5",
+]
+
+
+def evals(out: Path) -> list[float]:
+    """The mean return of every evaluation in a run folder's evals.csv."""
+    with open(out / "evals.csv") as f:
+        return [float(r["return_mean"]) for r in csv.DictReader(f)]
 
 
 def run_cli(

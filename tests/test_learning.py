@@ -2,21 +2,10 @@
 
 import csv
 
+from conftest import PENDULUM_SMALL, evals
+
 from td3lab.config import resolve
 from td3lab.trainer import Trainer
-
-PENDULUM_SMALL = [
-    "network.hidden=[64,64]",
-    "learning_starts=1000",
-    "buffer_size=20000",
-    "eval_every=5000",
-    "eval_episodes=5",
-]
-
-
-def evals(out):
-    with open(out / "evals.csv") as f:
-        return [float(r["return_mean"]) for r in csv.DictReader(f)]
 
 
 def test_td3_learns_pendulum_within_15000_steps(tmp_path):

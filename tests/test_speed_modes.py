@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from conftest import PENDULUM_SMALL, evals
 
 from td3lab import agent as agent_module
 from td3lab import checkpoint as ckpt
@@ -170,20 +171,6 @@ def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch, capfd):
 
 
 # ---------------------------------------------------------------- learning in each mode
-PENDULUM_SMALL = [
-    "network.hidden=[64,64]",
-    "learning_starts=1000",
-    "buffer_size=20000",
-    "eval_every=5000",
-    "eval_episodes=5",
-]
-
-
-def evals(out):
-    with open(out / "evals.csv") as f:
-        return [float(r["return_mean"]) for r in csv.DictReader(f)]
-
-
 @pytest.mark.parametrize("mode", OTHER_MODES, ids=mode_id)
 def test_td3_learns_pendulum_in_every_mode(tmp_path, mode):
     # tests/test_learning.py runs the default mode; this is the same test in the others.
