@@ -42,6 +42,7 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
+from td3lab import allocator
 from td3lab.logging import atomic_write_text
 
 HERE = Path(__file__).resolve().parent
@@ -334,7 +335,7 @@ def sb3_python(create: bool) -> Path | None:
     return py
 
 
-def sb3_end_to_end(a: argparse.Namespace) -> dict[str, Any]:
+def sb3_end_to_end(a: argparse.Namespace, env: dict[str, str] | None = None) -> dict[str, Any]:
     py = sb3_python(create=not a.quick and not a.skip_sb3)
     if py is None or a.skip_sb3:
         return {"skipped": "no bench/.venv-sb3 (the full benchmark creates it)"}
@@ -345,7 +346,7 @@ def sb3_end_to_end(a: argparse.Namespace) -> dict[str, Any]:
     if a.threads:
         cmd += ["--threads", str(a.threads)]
     started = time.perf_counter()
-    p = run_process(cmd, 600)
+    p = run_process(cmd, 600, env)
     r = json.loads(p.stdout.strip().splitlines()[-1])
     return {
         "steps_per_s": rate_summary(r["window_steps_per_s"]),
@@ -354,6 +355,7 @@ def sb3_end_to_end(a: argparse.Namespace) -> dict[str, Any]:
         "process_s": time.perf_counter() - started,
         "threads": r["threads"],
         "versions": {"torch": r["torch"], "stable_baselines3": r["stable_baselines3"]},
+        "ld_preload": (env or {}).get("LD_PRELOAD"),
     }
 
 
@@ -568,22 +570,31 @@ def markdown(r: dict[str, Any]) -> str:
         f"## End to end: `td3lab train` (td3) on BipedalWalker-v3 after "
         f"{r['settings']['learning_starts']:,} random steps, environment steps/s",
         "",
-        "| run | steps/s (median) | best window | vs sb3 |",
-        "|---|---|---|---|",
+        "| run | steps/s (median) | best window | vs sb3 | vs sb3 + jemalloc |",
+        "|---|---|---|---|---|",
     ]  # fmt: skip
     sb3 = r["end_to_end"]["sb3"]
+    sb3_jemalloc = r["end_to_end"].get("sb3_jemalloc", {"skipped": "not run"})
+
+    def times(x: float | None) -> str:
+        return f"{x:.2f}×" if x else "–"
+
     for name, e in r["end_to_end"]["td3lab"].items():
         vs = r["ratios"]["td3lab_vs_sb3"].get(name)
+        vs_j = r["ratios"].get("td3lab_vs_sb3_jemalloc", {}).get(name)
         lines.append(
             f"| td3lab {name} | {fmt(e['steps_per_s']['median'])} | "
-            f"{fmt(e['steps_per_s']['best'])} | {fmt(vs, 2) + '×' if vs else '–'} |"
+            f"{fmt(e['steps_per_s']['best'])} | {times(vs)} | {times(vs_j)} |"
         )
-    if "skipped" in sb3:
-        lines.append(f"| stable-baselines3 TD3 | skipped: {sb3['skipped']} | | |")
-    else:
+    for label, s in (("", sb3), (" with jemalloc preloaded", sb3_jemalloc)):
+        if "skipped" in s:
+            lines.append(f"| stable-baselines3 TD3{label} | skipped: {s['skipped']} | | | |")
+            continue
+        vs = s["steps_per_s"]["median"] / sb3["steps_per_s"]["median"]
         lines.append(
-            f"| stable-baselines3 {sb3['versions']['stable_baselines3']} TD3 | "
-            f"{fmt(sb3['steps_per_s']['median'])} | {fmt(sb3['steps_per_s']['best'])} | 1× |"
+            f"| stable-baselines3 {s['versions']['stable_baselines3']} TD3{label} | "
+            f"{fmt(s['steps_per_s']['median'])} | {fmt(s['steps_per_s']['best'])} | "
+            f"{times(vs)} | |"
         )
     first = next(iter(r["memory"].values()))
     lines += [
@@ -631,9 +642,12 @@ def main() -> int:
     a.sb3_steps = 300 if quick else 2_500
     a.e2e_window = 100 if quick else 250
     started = time.perf_counter()
-    env = dict(os.environ)
+    plain = dict(os.environ)
+    plain.pop("LD_PRELOAD", None)
     if a.threads:
-        env["OMP_NUM_THREADS"] = str(a.threads)
+        plain["OMP_NUM_THREADS"] = str(a.threads)
+    # td3lab's measurements run with jemalloc, as the `td3lab` command does (allocator.py).
+    env = allocator.preload_env(plain)
     common = ["--device", a.device] + (["--quick"] if quick else [])
 
     result: dict[str, Any] = {
@@ -651,6 +665,7 @@ def main() -> int:
             "sb3_learning_steps": a.sb3_steps,
             "end_to_end_window_steps": a.e2e_window,
             "end_to_end": "eval_episodes=0, checkpoint_every=0 (only the final one)",
+            "jemalloc": allocator.find_jemalloc(),
         },
     }
     modes = all_modes()
@@ -710,10 +725,18 @@ def main() -> int:
                     flush=True,
                 )
             e2e[f"{name} ({mode_name(*run[:2])})"] = done[run]
-    sb3 = sb3_end_to_end(a)
-    if "skipped" not in sb3:
-        print(f"bench:   sb3                   {sb3['steps_per_s']['median']:7.1f} steps/s")
-    result["end_to_end"] = {"td3lab": e2e, "sb3": sb3}
+    # Stable-Baselines3 as it installs (the reference of the ratios), and, for a fair view
+    # of what the allocator alone is worth, once more with td3lab's jemalloc preloaded.
+    sb3 = sb3_end_to_end(a, plain)
+    sb3_jemalloc: dict[str, Any] = {"skipped": "no jemalloc library found"}
+    if "skipped" in sb3:
+        sb3_jemalloc = sb3
+    elif env.get("LD_PRELOAD") and not quick:
+        sb3_jemalloc = sb3_end_to_end(a, env)
+    for name, r in (("sb3", sb3), ("sb3 + jemalloc", sb3_jemalloc)):
+        if "skipped" not in r:
+            print(f"bench:   {name:22s}{r['steps_per_s']['median']:7.1f} steps/s")
+    result["end_to_end"] = {"td3lab": e2e, "sb3": sb3, "sb3_jemalloc": sb3_jemalloc}
     neighbours["end_to_end"] = probe.cores()
 
     print("bench: memory with a full 1M buffer", flush=True)
@@ -728,11 +751,16 @@ def main() -> int:
         print(f"bench:   {mode_name(*mode):13s} peak {rss['peak_rss_bytes'] / 2**20:6.0f} MiB")
 
     # Ratios: td3lab / sb3 end to end, td3lab's update / its precision's matmul bound.
-    ratios: dict[str, Any] = {"td3lab_vs_sb3": {}, "update_vs_bound": {}}
-    sb3_rate = sb3.get("steps_per_s", {}).get("median")
-    for name, e in e2e.items():
-        if sb3_rate:
-            ratios["td3lab_vs_sb3"][name] = e["steps_per_s"]["median"] / sb3_rate
+    ratios: dict[str, Any] = {
+        "td3lab_vs_sb3": {},
+        "td3lab_vs_sb3_jemalloc": {},
+        "update_vs_bound": {},
+    }
+    for key, ref in (("td3lab_vs_sb3", sb3), ("td3lab_vs_sb3_jemalloc", sb3_jemalloc)):
+        ref_rate = ref.get("steps_per_s", {}).get("median")
+        for name, e in e2e.items():
+            if ref_rate:
+                ratios[key][name] = e["steps_per_s"]["median"] / ref_rate
     for preset, per_mode in result["update"].items():
         for mode, u in per_mode.items():
             bound = result["matmul"][preset][mode.split("+")[0]]["bound_updates_per_s"]

@@ -119,3 +119,31 @@ def test_presets_command_lists_every_preset_and_value():
 def test_unknown_command_is_one_line():
     r = run_cli("fly")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("setting", ["", "0"])
+def test_train_runs_with_jemalloc_unless_told_not_to(tmp_path, monkeypatch, setting):
+    from td3lab.allocator import find_jemalloc
+
+    monkeypatch.setenv("TD3LAB_JEMALLOC", setting)
+    found = find_jemalloc()
+    if setting == "" and found is None:
+        pytest.skip("no jemalloc library on this machine (td3lab's dev extra installs Ray's)")
+    out = tmp_path / "run"
+    r = run_cli("train", "--env", "Pendulum-v1", "--total-steps", "150", "--out", str(out), *SMALL)
+    assert r.returncode == 0, r.stderr
+    status = json.loads((out / "run.json").read_text())
+    assert status["allocator"] == ("system" if setting == "0" else "jemalloc")
+
+
+def test_jemalloc_setting_names_a_library(tmp_path, monkeypatch):
+    from td3lab.allocator import find_jemalloc, preload_env
+
+    lib = tmp_path / "libjemalloc.so"
+    monkeypatch.setenv("TD3LAB_JEMALLOC", str(lib))
+    assert find_jemalloc() is None  # a path that is not a file is not preloaded
+    lib.write_bytes(b"")
+    assert find_jemalloc() == str(lib)
+    assert preload_env({"LD_PRELOAD": "/x/libother.so"})["LD_PRELOAD"] == f"{lib}:/x/libother.so"
+    monkeypatch.setenv("TD3LAB_JEMALLOC", "0")
+    assert find_jemalloc() is None and "LD_PRELOAD" not in preload_env({})

@@ -206,15 +206,15 @@ def test_failure_leaves_old_output_and_no_temp_file(tmp_path, ext):
     out = tmp_path / f"walker{ext}"
     out.write_bytes(b"old video")
     (tmp_path / f"walker{ext}.json").write_text("old sidecar")
-    real_act, calls = agent.act, []
+    real_policy, calls = agent.policy, []
 
-    def failing_act(obs):
+    def failing_policy(obs):
         calls.append(1)
         if len(calls) == 30:
             raise RuntimeError("boom")
-        return real_act(obs)
+        return real_policy(obs)
 
-    agent.act = failing_act
+    agent.policy = failing_policy
     with pytest.raises(RuntimeError, match="boom"):
         record_video(agent, "Pendulum-v1", out)
     assert out.read_bytes() == b"old video"

@@ -112,6 +112,35 @@ def test_every_mode_computes_the_fp32_eager_update(preset, mode):
             assert (x - y).abs().max() <= 2 * steps * 1e-3 + 1e-6, name
 
 
+@pytest.mark.parametrize("mode", speed_modes(), ids=mode_id)
+@pytest.mark.parametrize("preset", ["ddpg", "td3", "td3-new-layers"])
+def test_numpy_policy_is_the_actor_after_every_kind_of_write(tmp_path, preset, mode):
+    """`policy` reads the actor's memory through NumPy views, built once: they must follow
+    the update (compiled or not), the batch-norm statistics, and a checkpoint load."""
+    agent = make_agent(preset, mode)
+    obs = fixed_batch(5).obs
+
+    def assert_policy_is_actor():
+        for o in obs[:4]:
+            expected = agent.act(o.unsqueeze(0))[0].numpy()
+            np.testing.assert_allclose(agent.policy(o.numpy()), expected, rtol=0, atol=2e-6)
+
+    assert_policy_is_actor()
+    before = agent.policy(obs[0].numpy())
+    for k in range(4):
+        agent.update(fixed_batch(k))
+    assert not np.allclose(agent.policy(obs[0].numpy()), before)
+    assert_policy_is_actor()
+    other = make_agent(preset, mode, "seed=7")
+    path = tmp_path / "policy.safetensors"
+    ckpt.save_policy(path, other, other.cfg, {})
+    ckpt.load_networks(agent, ckpt.read(path), ("actor", "critics"))
+    np.testing.assert_allclose(
+        agent.policy(obs[0].numpy()), other.policy(obs[0].numpy()), rtol=0, atol=2e-6
+    )
+    assert_policy_is_actor()
+
+
 @pytest.mark.parametrize("written_out", [False, True], ids=["fused-kernel", "written-out"])
 def test_adam_step_is_torch_adam(monkeypatch, written_out):
     # written_out: the arithmetic that compiled graphs use, run eagerly here.

@@ -29,12 +29,13 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 
 from td3lab.buffer import Batch
 from td3lab.config import Config
-from td3lab.networks import Actor, Critics
+from td3lab.networks import Actor, Critics, NumpyPolicy
 
 
 class TD3Agent:
@@ -71,6 +72,7 @@ class TD3Agent:
         self.updates = 0
         self.actor_updates = 0
         self.stats = UpdateStats(device)
+        self._numpy_policy: NumpyPolicy | None = None  # built on the first `policy` call
         self.precision = resolve_precision(cfg.precision, device)  # fp32 or bf16
         self.compiled = False  # True once the update runs as compiled graphs
         self.compile_seconds = 0.0  # wall time of the compiled stages' first calls
@@ -83,6 +85,17 @@ class TD3Agent:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic action μ(s) for a batch of observations `[B, obs_dim]`."""
         return self.actor(obs)
+
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action μ(s) for one observation, as a NumPy array: what acting in an
+        environment asks for. On a CPU it is computed in NumPy (see `NumpyPolicy`: a third
+        of the time of `act` for one observation); elsewhere it is `act`."""
+        if self.device.type != "cpu":
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+            return self.act(obs_t)[0].cpu().numpy()
+        if self._numpy_policy is None:
+            self._numpy_policy = NumpyPolicy(self.actor)
+        return self._numpy_policy(obs)
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

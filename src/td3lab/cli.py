@@ -7,7 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from td3lab import compare, report
+from td3lab import allocator, compare, report
 from td3lab.errors import UsageError
 
 
@@ -289,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # run as a program, not called from Python: jemalloc, if found
+        allocator.reexec_with_jemalloc(sys.argv[1:])
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)

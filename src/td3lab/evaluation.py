@@ -43,14 +43,15 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         total, disc, weight, length = 0.0, 0.0, 1.0, 0
         first = True
         while True:
-            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=agent.device).unsqueeze(0)
-            action = agent.act(obs_t)
+            action = agent.policy(obs)
             if first:
-                q = agent.q_values(obs_t, action)[:, 0]
+                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=agent.device)
+                act_t = torch.as_tensor(action, dtype=torch.float32, device=agent.device)
+                q = agent.q_values(obs_t.unsqueeze(0), act_t.unsqueeze(0))[:, 0]
                 q1s.append(float(q[0]))
                 qmins.append(float(q.min()))
                 first = False
-            obs, reward, terminated, truncated, _ = env.step(scale(action[0].cpu().numpy()))
+            obs, reward, terminated, truncated, _ = env.step(scale(action))
             total += float(reward)
             disc += weight * float(reward)
             weight *= gamma

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -134,6 +135,45 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor, batch_stats: bool | None = None) -> torch.Tensor:
         return torch.tanh(self.net(obs, batch_stats=batch_stats)[0])
+
+
+class NumpyPolicy:
+    """The actor for one observation on a CPU, in NumPy, on views of the actor's own memory.
+
+    Acting is one observation at a time, where PyTorch's per-operator dispatch (~5-10 µs an
+    operator, a dozen operators) is most of the cost: measured in the training loop, 300 µs
+    a step with `Actor`, 100 µs with this. The views stay valid because the update, the soft
+    update and checkpoint loading all write the weights and batch-norm statistics in place.
+    Equal to `Actor` in eval mode up to float32 rounding (~1e-7).
+    """
+
+    def __init__(self, actor: Actor) -> None:
+        net = actor.net
+        if net.weights[0].device.type != "cpu":
+            raise ValueError("NumpyPolicy needs an actor on the CPU")
+        self.layers = [
+            (w.detach()[0].numpy(), b.detach()[0, 0].numpy())
+            for w, b in zip(net.weights, net.biases, strict=True)
+        ]
+        self.norms = [
+            (n.running_mean.numpy(), n.running_var.numpy(), n.weight.detach().numpy(),
+             n.bias.detach().numpy(), n.eps)
+            for n in net.norms
+        ]  # fmt: skip
+        self.leaky = net.spec.activation == "leaky_relu"
+        self.slope = net.spec.leaky_relu_slope
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """μ(s) for one observation `[obs_dim]`, float32 `[act_dim]` in [-1, 1]."""
+        x = np.asarray(obs, dtype=np.float32)
+        *hidden, (w_out, b_out) = self.layers
+        for i, (w, b) in enumerate(hidden):
+            x = x @ w + b
+            if self.norms:
+                mean, var, weight, bias, eps = self.norms[i]
+                x = (x - mean) / np.sqrt(var + eps) * weight + bias
+            x = np.where(x > 0, x, x * self.slope) if self.leaky else np.maximum(x, 0)
+        return np.tanh(x @ w_out + b_out)
 
 
 class Critics(nn.Module):

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import torch
 from PIL import Image, ImageDraw, ImageFont
 
 from td3lab.agent import TD3Agent
@@ -163,8 +162,7 @@ def _film_episode(
     total, t, complete = 0.0, 0, False
     sink.add(env.render(), f"{label}   step 0   return 0.0")
     while True:
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=agent.device)
-        action = agent.act(obs_t.unsqueeze(0))[0].cpu().numpy()
+        action = agent.policy(obs)
         obs, reward, terminated, truncated, _ = env.step(scale(action))
         total += float(reward)
         t += 1

@@ -21,6 +21,7 @@ import torch
 from tqdm import tqdm
 
 import td3lab
+from td3lab import allocator
 from td3lab import checkpoint as ckpt
 from td3lab.agent import TD3Agent
 from td3lab.buffer import ReplayBuffer
@@ -137,9 +138,7 @@ class Trainer:
                 if self.step < cfg.learning_starts:
                     action = self.rng.uniform(-1.0, 1.0, agent.act_dim)
                 else:
-                    obs_t = torch.as_tensor(self.obs, dtype=torch.float32, device=self.device)
-                    action = agent.act(obs_t.unsqueeze(0))[0].cpu().numpy()
-                    action = action + self.rng.normal(0.0, sigma, agent.act_dim)
+                    action = agent.policy(self.obs) + self.rng.normal(0.0, sigma, agent.act_dim)
                     action = np.clip(action, -1.0, 1.0)
                 next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
                 buffer.add(self.obs, action, reward, next_obs, terminated)
@@ -289,6 +288,7 @@ class Trainer:
                 "device": str(self.device),
                 "device_name": _device_name(self.device),
                 "threads": torch.get_num_threads(),
+                "allocator": allocator.current(),
                 "precision": self.agent.precision,
                 "compiled": self.agent.compiled,
                 "compile_seconds": round(self.agent.compile_seconds, 3),
