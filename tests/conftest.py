@@ -1,5 +1,6 @@
 import csv
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -8,6 +9,12 @@ import pytest
 
 # Tests should not fight over the 2 cores with PyTorch's own thread pool.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+# A test suite started as a background job (`make test &`) inherits SIGINT ignored, and so
+# would every process it starts: the Ray cluster and the drivers that the Ctrl-C tests
+# interrupt. A handler here instead puts SIGINT back to its default in each of them.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 ROOT = Path(__file__).resolve().parents[1]
 
