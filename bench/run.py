@@ -731,7 +731,9 @@ def main() -> int:
     sb3_jemalloc: dict[str, Any] = {"skipped": "no jemalloc library found"}
     if "skipped" in sb3:
         sb3_jemalloc = sb3
-    elif env.get("LD_PRELOAD") and not quick:
+    elif quick:
+        sb3_jemalloc = {"skipped": "quick mode"}
+    elif env.get("LD_PRELOAD"):
         sb3_jemalloc = sb3_end_to_end(a, env)
     for name, r in (("sb3", sb3), ("sb3 + jemalloc", sb3_jemalloc)):
         if "skipped" not in r:

@@ -72,7 +72,8 @@ class TD3Agent:
         self.updates = 0
         self.actor_updates = 0
         self.stats = UpdateStats(device)
-        self._numpy_policy: NumpyPolicy | None = None  # built on the first `policy` call
+        # Acting on a CPU goes through NumPy views of the actor (see `policy`).
+        self._numpy_policy = NumpyPolicy(self.actor) if torch.device(device).type == "cpu" else None
         self.precision = resolve_precision(cfg.precision, device)  # fp32 or bf16
         self.compiled = False  # True once the update runs as compiled graphs
         self.compile_seconds = 0.0  # wall time of the compiled stages' first calls
@@ -90,11 +91,9 @@ class TD3Agent:
         """Deterministic action μ(s) for one observation, as a NumPy array: what acting in an
         environment asks for. On a CPU it is computed in NumPy (see `NumpyPolicy`: a third
         of the time of `act` for one observation); elsewhere it is `act`."""
-        if self.device.type != "cpu":
+        if self._numpy_policy is None:
             obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
             return self.act(obs_t)[0].cpu().numpy()
-        if self._numpy_policy is None:
-            self._numpy_policy = NumpyPolicy(self.actor)
         return self._numpy_policy(obs)
 
     @torch.no_grad()

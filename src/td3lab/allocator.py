@@ -56,15 +56,12 @@ def find_jemalloc() -> str | None:
 def reexec_with_jemalloc(argv: list[str]) -> None:
     """Replace this process by `python -m td3lab ARGV` with jemalloc preloaded, when that is
     possible and not done yet; otherwise return and run as is."""
-    if not sys.platform.startswith("linux") or os.environ.get(MARK):
+    if os.environ.get(MARK):
         return
-    preload = os.environ.get("LD_PRELOAD", "")
-    if "jemalloc" in preload or "tcmalloc" in preload:
-        return
-    lib = find_jemalloc()
-    if lib is None:
-        return
-    env = dict(os.environ, **{MARK: "1", "LD_PRELOAD": f"{lib}:{preload}" if preload else lib})
+    env = preload_env()
+    if env.get("LD_PRELOAD") == os.environ.get("LD_PRELOAD"):
+        return  # no library found, disabled, not Linux, or an allocator preloaded already
+    env[MARK] = "1"
     try:
         os.execve(sys.executable, [sys.executable, "-m", "td3lab", *argv], env)
     except OSError:
@@ -86,11 +83,13 @@ def current() -> str:
 
 def preload_env(env: dict[str, str] | None = None) -> dict[str, str]:
     """A copy of `env` (default: this process's) whose processes get jemalloc as the
-    `td3lab` command does, for the benchmark's own worker processes."""
+    `td3lab` command does: unchanged where no library is found, it is disabled, this is not
+    Linux, or `LD_PRELOAD` already names jemalloc or tcmalloc."""
     env = dict(os.environ if env is None else env)
+    preload = env.get("LD_PRELOAD", "")
+    if not sys.platform.startswith("linux") or "jemalloc" in preload or "tcmalloc" in preload:
+        return env
     lib = find_jemalloc()
-    if lib is not None and sys.platform.startswith("linux"):
-        preload = env.get("LD_PRELOAD", "")
-        if "jemalloc" not in preload:
-            env["LD_PRELOAD"] = f"{lib}:{preload}" if preload else lib
+    if lib is not None:
+        env["LD_PRELOAD"] = f"{lib}:{preload}" if preload else lib
     return env

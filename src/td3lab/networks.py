@@ -151,7 +151,7 @@ class NumpyPolicy:
         net = actor.net
         if net.weights[0].device.type != "cpu":
             raise ValueError("NumpyPolicy needs an actor on the CPU")
-        self.layers = [
+        *self.hidden, self.output = [
             (w.detach()[0].numpy(), b.detach()[0, 0].numpy())
             for w, b in zip(net.weights, net.biases, strict=True)
         ]
@@ -166,13 +166,13 @@ class NumpyPolicy:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """μ(s) for one observation `[obs_dim]`, float32 `[act_dim]` in [-1, 1]."""
         x = np.asarray(obs, dtype=np.float32)
-        *hidden, (w_out, b_out) = self.layers
-        for i, (w, b) in enumerate(hidden):
+        for i, (w, b) in enumerate(self.hidden):
             x = x @ w + b
             if self.norms:
                 mean, var, weight, bias, eps = self.norms[i]
                 x = (x - mean) / np.sqrt(var + eps) * weight + bias
             x = np.where(x > 0, x, x * self.slope) if self.leaky else np.maximum(x, 0)
+        w_out, b_out = self.output
         return np.tanh(x @ w_out + b_out)
 
 
