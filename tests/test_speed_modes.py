@@ -199,6 +199,27 @@ def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch, capfd):
         assert torch.equal(x, y)
 
 
+@pytest.mark.skipif(not COMPILER, reason="no C++ compiler: compile=true runs eagerly")
+def test_compiled_agents_in_one_process_each_run_their_own_graph():
+    """The compiled update keeps no guards on an agent's modules (COMPILE_OPTIONS), so
+    agents whose tensors all have the same shapes but whose networks compute differently
+    must still never run each other's graphs; and a batch of another size compiles anew."""
+    variants = [(), ("network.activation='leaky_relu'", "network.leaky_relu_slope=0.5")]
+    compiled = [make_agent("td3", ("fp32", True), "policy_delay=1", *v) for v in variants]
+    eager = [make_agent("td3", ("fp32", False), "policy_delay=1", *v) for v in variants]
+    smaller = Batch(*(t[: B // 2] for t in fixed_batch(3)))
+    for batch in (fixed_batch(0), fixed_batch(1), smaller, fixed_batch(2)):
+        for a in compiled + eager:
+            a.update(batch)
+    assert all(a.compiled for a in compiled)
+    for ours, ref in zip(compiled, eager, strict=True):
+        for name, net in ref.networks().items():
+            theirs = list(net.parameters())
+            assert relative(list(ours.networks()[name].parameters()), theirs) < 1e-5, name
+    # The two networks have moved apart, so the comparison above could tell them apart.
+    assert relative(list(eager[1].actor.parameters()), list(eager[0].actor.parameters())) > 1e-3
+
+
 # ---------------------------------------------------------------- learning in each mode
 @pytest.mark.parametrize("mode", OTHER_MODES, ids=mode_id)
 def test_td3_learns_pendulum_in_every_mode(tmp_path, mode):

@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import itertools
 import sys
 import time
+import types
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -242,7 +244,7 @@ class TD3Agent:
     def _first_call(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         """Compile `fn` on its first call, timing it into `compile_seconds`; if compiling
         fails, warn once and run the whole update eagerly from then on."""
-        compiled = torch.compile(fn, dynamic=False)
+        compiled = torch.compile(own_code(fn), dynamic=False, options=dict(COMPILE_OPTIONS))
 
         def first(*args: Any) -> Any:
             start = time.perf_counter()
@@ -259,6 +261,34 @@ class TD3Agent:
             return out
 
         return first
+
+
+# Dynamo's guards on the agent's own modules (~600 a stage: their attributes, dicts, hooks
+# and parameters) are dropped, which nothing changes once an agent is built and which took
+# ~10% of an update to check; those on the rest (tensor shapes, config values, grad mode,
+# autocast) stay, so a batch of another size still compiles anew. Inductor's size asserts on
+# the graph's inputs go too: they re-check on every call shapes that the guards check or that
+# nothing changes. docs/speed.md has the figures.
+COMPILE_OPTIONS = {
+    "guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe,
+    "size_asserts": False,
+}
+_agents = itertools.count()
+
+
+def own_code(method: types.MethodType) -> types.MethodType:
+    """The bound method `method` with a code object of its own.
+
+    torch.compile keeps compiled graphs, and the guards that choose between them, per code
+    object: one per agent means that an agent's update never runs a graph compiled for
+    another agent, whatever their networks, which is what lets `COMPILE_OPTIONS` drop the
+    guards on the agent's own modules."""
+    func = method.__func__
+    code = func.__code__.replace(co_qualname=f"{func.__qualname__}[{next(_agents)}]")
+    copied = types.FunctionType(
+        code, func.__globals__, func.__name__, func.__defaults__, func.__closure__
+    )
+    return types.MethodType(copied, method.__self__)
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
