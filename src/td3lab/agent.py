@@ -268,10 +268,12 @@ class TD3Agent:
 # ~10% of an update to check; those on the rest (tensor shapes, config values, grad mode,
 # autocast) stay, so a batch of another size still compiles anew. Inductor's size asserts on
 # the graph's inputs go too: they re-check on every call shapes that the guards check or that
-# nothing changes. docs/speed.md has the figures.
+# nothing changes. The graph's wrapper, which calls its ~40 kernels and products, is C++
+# rather than Python. docs/speed.md has the figures.
 COMPILE_OPTIONS = {
     "guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe,
     "size_asserts": False,
+    "cpp_wrapper": True,
 }
 _agents = itertools.count()
 
