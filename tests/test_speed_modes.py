@@ -201,7 +201,7 @@ def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch, capfd):
 
 @pytest.mark.skipif(not COMPILER, reason="no C++ compiler: compile=true runs eagerly")
 def test_compiled_agents_in_one_process_each_run_their_own_graph():
-    """The compiled update keeps no guards on an agent's modules (COMPILE_OPTIONS), so
+    """The compiled update keeps no guards on an agent's modules (compile_options), so
     agents whose tensors all have the same shapes but whose networks compute differently
     must still never run each other's graphs; and a batch of another size compiles anew."""
     variants = [(), ("network.activation='leaky_relu'", "network.leaky_relu_slope=0.5")]

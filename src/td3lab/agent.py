@@ -244,7 +244,8 @@ class TD3Agent:
     def _first_call(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         """Compile `fn` on its first call, timing it into `compile_seconds`; if compiling
         fails, warn once and run the whole update eagerly from then on."""
-        compiled = torch.compile(own_code(fn), dynamic=False, options=dict(COMPILE_OPTIONS))
+        options = compile_options(self.device)
+        compiled = torch.compile(own_code(fn), dynamic=False, options=options)
 
         def first(*args: Any) -> Any:
             start = time.perf_counter()
@@ -263,18 +264,30 @@ class TD3Agent:
         return first
 
 
-# Dynamo's guards on the agent's own modules (~600 a stage: their attributes, dicts, hooks
-# and parameters) are dropped, which nothing changes once an agent is built and which took
-# ~10% of an update to check; those on the rest (tensor shapes, config values, grad mode,
-# autocast) stay, so a batch of another size still compiles anew. Inductor's size asserts on
-# the graph's inputs go too: they re-check on every call shapes that the guards check or that
-# nothing changes. The graph's wrapper, which calls its ~40 kernels and products, is C++
-# rather than Python. docs/speed.md has the figures.
-COMPILE_OPTIONS = {
-    "guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe,
-    "size_asserts": False,
-    "cpp_wrapper": True,
-}
+def compile_options(device: torch.device) -> dict[str, Any]:
+    """torch.compile's options for the update's stages (a new dict each time: torch.compile
+    pops `guard_filter_fn` out of the one it is given). docs/speed.md has the figures.
+
+    - Dynamo's guards on the agent's own modules (~600 a stage: their attributes, dicts,
+      hooks and parameters) are dropped: nothing changes them once an agent is built, and
+      checking them took ~10% of an update. The guards on the rest (tensor shapes, config
+      values, grad mode, autocast) stay, so a batch of another size still compiles anew.
+      `own_code` keeps agents from sharing graphs without them. (Kept where this torch
+      predates the filter.)
+    - Inductor's size asserts on the graph's inputs go: they re-check on every call shapes
+      that the guards check or that nothing changes.
+    - On a CPU the graph's wrapper, which calls its ~40 kernels and products, is C++ rather
+      than Python; measured on a CPU only, so a GPU keeps Inductor's default.
+    """
+    options: dict[str, Any] = {"size_asserts": False}
+    skip_module_guards = getattr(torch.compiler, "skip_guard_on_all_nn_modules_unsafe", None)
+    if skip_module_guards is not None:
+        options["guard_filter_fn"] = skip_module_guards
+    if device.type == "cpu":
+        options["cpp_wrapper"] = True
+    return options
+
+
 _agents = itertools.count()
 
 
@@ -283,7 +296,7 @@ def own_code(method: types.MethodType) -> types.MethodType:
 
     torch.compile keeps compiled graphs, and the guards that choose between them, per code
     object: one per agent means that an agent's update never runs a graph compiled for
-    another agent, whatever their networks, which is what lets `COMPILE_OPTIONS` drop the
+    another agent, whatever their networks, which is what lets `compile_options` drop the
     guards on the agent's own modules."""
     func = method.__func__
     code = func.__code__.replace(co_qualname=f"{func.__qualname__}[{next(_agents)}]")
