@@ -13,7 +13,8 @@ What it measures, in this order (docs/speed.md explains each number):
 3. end-to-end environment steps/s of `td3lab train` on BipedalWalker-v3 once learning has
    started, in the default mode, the fastest mode and the fastest float32 mode;
 4. the same figure for Stable-Baselines3's TD3 with the same hyperparameters, run in its
-   own virtual environment bench/.venv-sb3 (created on first use; never td3lab's);
+   own virtual environment bench/.venv-sb3 (created on first use; never td3lab's), in
+   rounds that alternate with 3 (td3lab, SB3, td3lab, then the mirror image);
 5. the resident memory of a process holding a full 1,000,000-transition BipedalWalker
    buffer while it trains, evaluates and writes a checkpoint;
 
@@ -270,9 +271,9 @@ def worker_update(a: argparse.Namespace) -> dict[str, Any]:
 
 # ---------------------------------------------------------------- 3. end to end
 def td3lab_end_to_end(
-    precision: str, compiled: bool, a: argparse.Namespace, tmp: Path, train_freq: int = 1
+    precision: str, compiled: bool, a: argparse.Namespace, out: Path, train_freq: int = 1
 ) -> dict[str, Any]:
-    out = tmp / f"e2e-{precision}-{compiled}-{train_freq}"
+    """`td3lab train` into the new run folder `out`, its steady rate read from train.csv."""
     total = a.learning_starts + a.e2e_steps
     cmd = [
         sys.executable, "-m", "td3lab", "train", "--algo", "td3", "--env", "BipedalWalker-v3",
@@ -309,6 +310,20 @@ def td3lab_end_to_end(
         "run_json_steps_per_s": run.get("steps_per_s"),
         "warnings": [line for line in p.stderr.splitlines() if "warning" in line.lower()][:5],
     }
+
+
+def pooled(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """One end-to-end figure from the same run repeated in several rounds: the median and
+    best of all their windows; each run's own result is kept under `rounds`."""
+    if not rounds:
+        return {"skipped": "not run"}
+    if "skipped" in rounds[0]:
+        return rounds[0]
+    per_run = ("steps_per_s", "steps_per_s_overall", "process_s", "first_window_s")
+    out = {k: v for k, v in rounds[0].items() if k not in per_run}
+    out["steps_per_s"] = rate_summary([w for r in rounds for w in r["steps_per_s"]["windows"]])
+    out["rounds"] = rounds
+    return out
 
 
 def sb3_python(create: bool) -> Path | None:
@@ -511,6 +526,7 @@ def fmt(x: float | None, digits: int = 0) -> str:
 
 def markdown(r: dict[str, Any]) -> str:
     m = r["machine"]
+    rounds = r["settings"].get("end_to_end_rounds", 1)
     lines = [
         f"# td3lab speed, {r['date']} on {m['host']}{' (quick)' if r['quick'] else ''}",
         "",
@@ -570,8 +586,12 @@ def markdown(r: dict[str, Any]) -> str:
         f"## End to end: `td3lab train` (td3) on BipedalWalker-v3 after "
         f"{r['settings']['learning_starts']:,} random steps, environment steps/s",
         "",
-        "| run | steps/s (median) | best window | vs sb3 | vs sb3 + jemalloc |",
-        "|---|---|---|---|---|",
+        f"td3lab's and Stable-Baselines3's runs alternate in {rounds} round(s) of mirrored "
+        "order; a figure is the median of its rounds' windows pooled.",
+        "",
+        "| run | steps/s (median) | each round | best window | vs sb3 | each round vs sb3 "
+        "| vs sb3 + jemalloc |",
+        "|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     sb3 = r["end_to_end"]["sb3"]
     sb3_jemalloc = r["end_to_end"].get("sb3_jemalloc", {"skipped": "not run"})
@@ -579,22 +599,27 @@ def markdown(r: dict[str, Any]) -> str:
     def times(x: float | None) -> str:
         return f"{x:.2f}×" if x else "–"
 
+    def each(e: dict[str, Any]) -> str:
+        return ", ".join(fmt(x["steps_per_s"]["median"]) for x in e.get("rounds", []))
+
     for name, e in r["end_to_end"]["td3lab"].items():
         vs = r["ratios"]["td3lab_vs_sb3"].get(name)
+        vs_each = r["ratios"].get("td3lab_vs_sb3_each_round", {}).get(name, [])
         vs_j = r["ratios"].get("td3lab_vs_sb3_jemalloc", {}).get(name)
         lines.append(
-            f"| td3lab {name} | {fmt(e['steps_per_s']['median'])} | "
-            f"{fmt(e['steps_per_s']['best'])} | {times(vs)} | {times(vs_j)} |"
+            f"| td3lab {name} | {fmt(e['steps_per_s']['median'])} | {each(e)} | "
+            f"{fmt(e['steps_per_s']['best'])} | {times(vs)} | "
+            f"{', '.join(times(x) for x in vs_each)} | {times(vs_j)} |"
         )
     for label, s in (("", sb3), (" with jemalloc preloaded", sb3_jemalloc)):
         if "skipped" in s:
-            lines.append(f"| stable-baselines3 TD3{label} | skipped: {s['skipped']} | | | |")
+            lines.append(f"| stable-baselines3 TD3{label} | skipped: {s['skipped']} | | | | | |")
             continue
         vs = s["steps_per_s"]["median"] / sb3["steps_per_s"]["median"]
         lines.append(
             f"| stable-baselines3 {s['versions']['stable_baselines3']} TD3{label} | "
-            f"{fmt(s['steps_per_s']['median'])} | {fmt(s['steps_per_s']['best'])} | "
-            f"{times(vs)} | |"
+            f"{fmt(s['steps_per_s']['median'])} | {each(s)} | {fmt(s['steps_per_s']['best'])} | "
+            f"{times(vs)} | | |"
         )
     first = next(iter(r["memory"].values()))
     lines += [
@@ -641,6 +666,7 @@ def main() -> int:
     a.e2e_steps = 400 if quick else 5_000
     a.sb3_steps = 300 if quick else 2_500
     a.e2e_window = 100 if quick else 250
+    a.rounds = 1 if quick else 2  # alternating td3lab and SB3 end-to-end runs
     started = time.perf_counter()
     plain = dict(os.environ)
     plain.pop("LD_PRELOAD", None)
@@ -664,6 +690,7 @@ def main() -> int:
             "td3lab_learning_steps": a.e2e_steps,
             "sb3_learning_steps": a.sb3_steps,
             "end_to_end_window_steps": a.e2e_window,
+            "end_to_end_rounds": a.rounds,
             "end_to_end": "eval_episodes=0, checkpoint_every=0 (only the final one)",
             "jemalloc": allocator.find_jemalloc(),
         },
@@ -713,31 +740,50 @@ def main() -> int:
     }
     print("bench: end to end", flush=True)
     probe = Neighbours()
-    e2e: dict[str, Any] = {}
-    done: dict[tuple[str, bool, int], dict[str, Any]] = {}
+    # This VM's speed drifts by 10-30% over tens of seconds, so the td3lab and SB3 runs
+    # that the ratios compare alternate, in rounds of mirrored order (A SB3 B, then B SB3 A):
+    # a drift linear in time weighs on every figure alike. Each figure pools the windows
+    # of its rounds; the deviating train_freq run and SB3 with jemalloc run once, after.
+    paired = list(dict.fromkeys(run for run in runs.values() if run[2] == 1))
+    schedule: list[tuple[str, bool, int] | None] = []  # None: a Stable-Baselines3 run
+    for i in range(a.rounds):
+        order = paired[: len(paired) // 2] + [None] + paired[len(paired) // 2 :]
+        schedule += order if i % 2 == 0 else order[::-1]
+    schedule += [run for run in dict.fromkeys(runs.values()) if run not in paired]
+    done: dict[tuple[str, bool, int], list[dict[str, Any]]] = {}
+    sb3_rounds: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="td3lab-bench-") as tmp:
-        for name, run in runs.items():
-            if run not in done:
-                done[run] = td3lab_end_to_end(*run[:2], a, Path(tmp), train_freq=run[2])
-                print(
-                    f"bench:   td3lab {mode_name(*run[:2]):13s} train_freq {run[2]:<3d}"
-                    f"{done[run]['steps_per_s']['median']:7.1f} steps/s",
-                    flush=True,
-                )
-            e2e[f"{name} ({mode_name(*run[:2])})"] = done[run]
+        for n, run in enumerate(schedule):
+            if run is None:
+                s = sb3_end_to_end(a, plain)
+                sb3_rounds.append(s)
+                if "skipped" not in s:
+                    print(f"bench:   sb3{'':32s}{s['steps_per_s']['median']:7.1f} steps/s")
+                continue
+            e = td3lab_end_to_end(*run[:2], a, Path(tmp) / f"e2e-{n}", train_freq=run[2])
+            done.setdefault(run, []).append(e)
+            print(
+                f"bench:   td3lab {mode_name(*run[:2]):13s} train_freq {run[2]:<3d}"
+                f"{e['steps_per_s']['median']:12.1f} steps/s",
+                flush=True,
+            )
+    e2e = {
+        f"{name} ({mode_name(*run[:2])})": {**pooled(done[run]), "alternated": run in paired}
+        for name, run in runs.items()
+    }
+    sb3 = pooled(sb3_rounds)
     # Stable-Baselines3 as it installs (the reference of the ratios), and, for a fair view
     # of what the allocator alone is worth, once more with td3lab's jemalloc preloaded.
-    sb3 = sb3_end_to_end(a, plain)
     sb3_jemalloc: dict[str, Any] = {"skipped": "no jemalloc library found"}
     if "skipped" in sb3:
         sb3_jemalloc = sb3
     elif quick:
         sb3_jemalloc = {"skipped": "quick mode"}
     elif env.get("LD_PRELOAD"):
-        sb3_jemalloc = sb3_end_to_end(a, env)
-    for name, r in (("sb3", sb3), ("sb3 + jemalloc", sb3_jemalloc)):
-        if "skipped" not in r:
-            print(f"bench:   {name:22s}{r['steps_per_s']['median']:7.1f} steps/s")
+        sb3_jemalloc = pooled([sb3_end_to_end(a, env)])
+        print(
+            f"bench:   sb3 + jemalloc{'':21s}{sb3_jemalloc['steps_per_s']['median']:7.1f} steps/s"
+        )
     result["end_to_end"] = {"td3lab": e2e, "sb3": sb3, "sb3_jemalloc": sb3_jemalloc}
     neighbours["end_to_end"] = probe.cores()
 
@@ -763,6 +809,15 @@ def main() -> int:
         for name, e in e2e.items():
             if ref_rate:
                 ratios[key][name] = e["steps_per_s"]["median"] / ref_rate
+    # The same ratio within each round alone: how far one round's figure can be trusted.
+    ratios["td3lab_vs_sb3_each_round"] = {
+        name: [
+            t["steps_per_s"]["median"] / s["steps_per_s"]["median"]
+            for t, s in zip(e["rounds"], sb3["rounds"], strict=True)
+        ]
+        for name, e in e2e.items()
+        if e["alternated"] and "rounds" in sb3
+    }
     for preset, per_mode in result["update"].items():
         for mode, u in per_mode.items():
             bound = result["matmul"][preset][mode.split("+")[0]]["bound_updates_per_s"]
@@ -783,8 +838,13 @@ def main() -> int:
     atomic_write_text(stem.with_suffix(".json"), json.dumps(result, indent=2) + "\n")
     atomic_write_text(stem.with_suffix(".md"), md)
     print(md)
-    print("ratios td3lab/sb3: " + (", ".join(f"{k} {v:.2f}×" for k, v in
-          ratios["td3lab_vs_sb3"].items()) or "no sb3 run"))  # fmt: skip
+    each = ratios["td3lab_vs_sb3_each_round"]
+    vs_sb3 = [
+        f"{k} {v:.2f}×"
+        + (f" (rounds {', '.join(f'{x:.2f}×' for x in each[k])})" if k in each else "")
+        for k, v in ratios["td3lab_vs_sb3"].items()
+    ]
+    print("ratios td3lab/sb3: " + (", ".join(vs_sb3) or "no sb3 run"))
     print(
         "ratios td3lab/bound (td3): "
         + ", ".join(f"{k} {v['ratio']:.2f}" for k, v in ratios["update_vs_bound"]["td3"].items())
