@@ -414,7 +414,7 @@ class Trainer:
         self.resumed_from = self.step
 
     @classmethod
-    def resume(cls, run: Path, progress: bool = True, device: str | None = None) -> Trainer:
+    def resume(cls, run: Path, progress: bool = True) -> Trainer:
         """A Trainer that carries on a run folder from its latest checkpoint."""
         run = Path(run)
         config_path = run / "config.json"
