@@ -326,6 +326,18 @@ def pooled(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def end_to_end_schedule(paired: list[Any], once: list[Any], rounds: int) -> list[Any]:
+    """The order of the end-to-end runs; None stands for a Stable-Baselines3 run.
+
+    This VM's speed drifts by 10-30% over tens of seconds, so the td3lab runs that the
+    ratios compare (`paired`) alternate with SB3's, in rounds of mirrored order (A SB3 B,
+    then B SB3 A): a drift linear in time weighs on every figure alike. The runs in `once`
+    (the deviating train_freq one) come after, once."""
+    order = [*paired[: len(paired) // 2], None, *paired[len(paired) // 2 :]]
+    schedule = [x for i in range(rounds) for x in (order if i % 2 == 0 else order[::-1])]
+    return schedule + once
+
+
 def sb3_python(create: bool) -> Path | None:
     py = SB3_VENV / "bin" / "python"
     if py.exists():
@@ -740,16 +752,9 @@ def main() -> int:
     }
     print("bench: end to end", flush=True)
     probe = Neighbours()
-    # This VM's speed drifts by 10-30% over tens of seconds, so the td3lab and SB3 runs
-    # that the ratios compare alternate, in rounds of mirrored order (A SB3 B, then B SB3 A):
-    # a drift linear in time weighs on every figure alike. Each figure pools the windows
-    # of its rounds; the deviating train_freq run and SB3 with jemalloc run once, after.
     paired = list(dict.fromkeys(run for run in runs.values() if run[2] == 1))
-    schedule: list[tuple[str, bool, int] | None] = []  # None: a Stable-Baselines3 run
-    for i in range(a.rounds):
-        order = paired[: len(paired) // 2] + [None] + paired[len(paired) // 2 :]
-        schedule += order if i % 2 == 0 else order[::-1]
-    schedule += [run for run in dict.fromkeys(runs.values()) if run not in paired]
+    once = [run for run in dict.fromkeys(runs.values()) if run not in paired]
+    schedule = end_to_end_schedule(paired, once, a.rounds)
     done: dict[tuple[str, bool, int], list[dict[str, Any]]] = {}
     sb3_rounds: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="td3lab-bench-") as tmp:

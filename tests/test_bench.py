@@ -1,16 +1,49 @@
 """The benchmark command, in its quick mode, so that it cannot rot. Speed targets are read
 from bench/results, never asserted here."""
 
+import importlib.util
 import json
 import subprocess
 import sys
 
+import pytest
 import torch
 from conftest import ROOT
 
 from td3lab.agent import compiler_missing
 
 COMPILER = compiler_missing(torch.device("cpu")) is None
+
+
+def bench_module():
+    spec = importlib.util.spec_from_file_location("bench_run", ROOT / "bench" / "run.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("paired", [["A"], ["A", "B"], ["A", "B", "C"]])
+def test_end_to_end_runs_alternate_with_sb3_in_mirrored_rounds(paired):
+    schedule = bench_module().end_to_end_schedule(paired, ["K16"], rounds=2)
+    assert schedule[-1] == "K16" and schedule.count("K16") == 1  # the deviation, once, last
+    rounds = schedule[:-1]
+    assert rounds.count(None) == 2  # one Stable-Baselines3 run per round
+    assert rounds[len(rounds) // 2 :] == rounds[: len(rounds) // 2][::-1]  # mirrored
+    # Every run's mean position is the SB3 runs' mean position: a linear drift cancels.
+    sb3_mean = sum(i for i, x in enumerate(rounds) if x is None) / 2
+    for run in paired:
+        assert rounds.count(run) == 2
+        assert sum(i for i, x in enumerate(rounds) if x == run) / 2 == sb3_mean
+
+
+def test_pooled_end_to_end_figure_is_the_median_of_all_rounds_windows():
+    pooled = bench_module().pooled
+    one = {"mode": "m", "steps_per_s": {"windows": [1.0, 2.0, 9.0]}, "process_s": 3.0}
+    two = {"mode": "m", "steps_per_s": {"windows": [4.0, 5.0]}, "process_s": 4.0}
+    p = pooled([one, two])
+    assert p["steps_per_s"]["median"] == 4.0 and p["steps_per_s"]["best"] == 9.0
+    assert p["rounds"] == [one, two] and p["mode"] == "m" and "process_s" not in p
+    assert pooled([{"skipped": "why"}]) == {"skipped": "why"}
 
 
 def test_bench_quick_mode_writes_its_results(tmp_path):
@@ -39,8 +72,14 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
     assert any(name.startswith("default") for name in runs)
     assert all(e["steps_per_s"]["median"] > 0 for e in runs.values())
     assert {e["train_freq"] for e in runs.values()} == {1, 16}  # the paper's loop, and K = 16
+    assert all(len(e["rounds"]) == result["settings"]["end_to_end_rounds"] or not e["alternated"]
+               for e in runs.values())  # fmt: skip
     sb3 = result["end_to_end"]["sb3"]
     assert "skipped" in sb3 or sb3["steps_per_s"]["median"] > 0
+    if "skipped" not in sb3:  # each round's ratio, for every run that alternated with SB3
+        each = result["ratios"]["td3lab_vs_sb3_each_round"]
+        assert {n for n, e in runs.items() if e["alternated"]} == set(each)
+        assert all(len(v) == len(sb3["rounds"]) for v in each.values())
     for mem in result["memory"].values():
         assert mem["buffer_transitions"] == 1_000_000 and mem["peak_rss_bytes"] > 0
     assert "td3" in result["ratios"]["update_vs_bound"]
