@@ -667,15 +667,20 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--skip-sb3", action="store_true", help="do not run stable-baselines3")
     p.add_argument(
+        "--sb3-jemalloc",
+        action="store_true",
+        help="run stable-baselines3 once more with jemalloc preloaded (+40 s)",
+    )
+    p.add_argument(
         "--train-freq", type=int, default=16, help="train_freq of the deviating end-to-end run"
     )
     p.add_argument("--out", type=Path, default=RESULTS, help="folder for the results")
     a = p.parse_args()
     quick = a.quick
-    a.seconds = 1.0 if quick else 4.0  # steady-state measurement per preset and mode
+    a.seconds = 1.0 if quick else 3.0  # steady-state measurement per preset and mode
     a.window = 25 if quick else 100  # updates per window
     a.learning_starts = 300 if quick else 10_000
-    a.e2e_steps = 400 if quick else 5_000
+    a.e2e_steps = 400 if quick else 4_000
     a.sb3_steps = 300 if quick else 2_500
     a.e2e_window = 100 if quick else 250
     a.rounds = 1 if quick else 2  # alternating td3lab and SB3 end-to-end runs
@@ -777,13 +782,14 @@ def main() -> int:
         for name, run in runs.items()
     }
     sb3 = pooled(sb3_rounds)
-    # Stable-Baselines3 as it installs (the reference of the ratios), and, for a fair view
-    # of what the allocator alone is worth, once more with td3lab's jemalloc preloaded.
+    # Stable-Baselines3 as it installs is the reference of the ratios. With --sb3-jemalloc,
+    # once more with td3lab's jemalloc preloaded, for what the allocator alone is worth
+    # (measured: 0.91-1.04x, so it is not part of every run).
     sb3_jemalloc: dict[str, Any] = {"skipped": "no jemalloc library found"}
     if "skipped" in sb3:
         sb3_jemalloc = sb3
-    elif quick:
-        sb3_jemalloc = {"skipped": "quick mode"}
+    elif quick or not a.sb3_jemalloc:
+        sb3_jemalloc = {"skipped": "quick mode" if quick else "not asked for (--sb3-jemalloc)"}
     elif env.get("LD_PRELOAD"):
         sb3_jemalloc = pooled([sb3_end_to_end(a, env)])
         print(
