@@ -34,7 +34,7 @@ train: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The speed benchmark (docs/speed.md): about 6-8 minutes, results in bench/results/.
+# The speed benchmark (docs/speed.md): about 7-10 minutes, results in bench/results/.
 bench: $(STAMP)
 	$(BIN)/python bench/run.py
 
