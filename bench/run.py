@@ -315,11 +315,12 @@ def td3lab_end_to_end(
 def pooled(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     """One end-to-end figure from the same run repeated in several rounds: the median and
     best of all their windows; each run's own result is kept under `rounds`."""
-    if not rounds:
-        return {"skipped": "not run"}
     if "skipped" in rounds[0]:
         return rounds[0]
-    per_run = ("steps_per_s", "steps_per_s_overall", "process_s", "first_window_s")
+    per_run = (
+        "steps_per_s", "steps_per_s_overall", "process_s", "first_window_s",
+        "run_json_steps_per_s", "warnings",
+    )  # fmt: skip
     out = {k: v for k, v in rounds[0].items() if k not in per_run}
     out["steps_per_s"] = rate_summary([w for r in rounds for w in r["steps_per_s"]["windows"]])
     out["rounds"] = rounds
@@ -777,14 +778,12 @@ def main() -> int:
                 f"{e['steps_per_s']['median']:12.1f} steps/s",
                 flush=True,
             )
-    e2e = {
-        f"{name} ({mode_name(*run[:2])})": {**pooled(done[run]), "alternated": run in paired}
-        for name, run in runs.items()
-    }
+    figures = {run: {**pooled(done[run]), "alternated": run in paired} for run in done}
+    e2e = {f"{name} ({mode_name(*run[:2])})": figures[run] for name, run in runs.items()}
     sb3 = pooled(sb3_rounds)
     # Stable-Baselines3 as it installs is the reference of the ratios. With --sb3-jemalloc,
     # once more with td3lab's jemalloc preloaded, for what the allocator alone is worth
-    # (measured: 0.91-1.04x, so it is not part of every run).
+    # (measured: 0.91-1.06x, so it is not part of every run).
     sb3_jemalloc: dict[str, Any] = {"skipped": "no jemalloc library found"}
     if "skipped" in sb3:
         sb3_jemalloc = sb3
