@@ -1,5 +1,6 @@
 import csv
 
+import torch
 from conftest import SMALL, run_cli
 
 from td3lab.config import resolve
@@ -65,3 +66,47 @@ def test_training_on_pendulum_stores_no_terminal(tmp_path):
     t.run()
     assert len(t.buffer) == 450 and float(t.buffer.terminated[:450].sum()) == 0.0
     assert len(rows(tmp_path / "episodes.csv")) == 2  # 200-step episodes
+
+
+def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch):
+    # The step after a critic-only update is collected before that update runs: the run must
+    # be the one a strictly ordered loop gives, row for row and weight for weight, across
+    # evaluations, checkpoints and episode ends that fall on either step of a pair.
+    sets = [s for s in SMALL if s != "--set"] + [
+        "eval_every=301",
+        "eval_episodes=2",
+        "checkpoint_every=250",
+        "log_every=25",
+    ]
+    ahead = []
+    original = Trainer._can_collect_ahead
+
+    def counted(self):
+        allowed = original(self)
+        ahead.append(allowed)
+        return allowed
+
+    monkeypatch.setattr(Trainer, "_can_collect_ahead", counted)
+    runs = []
+    for in_order in (True, False):
+        monkeypatch.setattr(Trainer, "collect_ahead", not in_order)
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=4, total_steps=1001, sets=sets)
+        out = tmp_path / str(in_order)
+        t = Trainer(cfg, out, progress=False)
+        t.run()
+        files = {f: rows(out / f) for f in ("episodes.csv", "evals.csv", "train.csv")}
+        weights = {
+            f"{name}.{k}": v.clone()
+            for name, net in t.agent.networks().items()
+            for k, v in net.state_dict().items()
+        }
+        runs.append((files, weights, t.agent.updates))
+    (files_a, weights_a, updates_a), (files_b, weights_b, updates_b) = runs
+    assert updates_a == updates_b == 1001 - 100 + 1
+    collected_ahead = sum(ahead[len(ahead) // 2 :])
+    assert not any(ahead[: len(ahead) // 2]) and collected_ahead > 350
+    for f in files_a:
+        assert len(files_a[f]) > 0 and files_a[f] == files_b[f], f
+    assert weights_a.keys() == weights_b.keys()
+    for k in weights_a:
+        assert torch.equal(weights_a[k], weights_b[k]), k

@@ -24,7 +24,7 @@ import td3lab
 from td3lab import allocator
 from td3lab import checkpoint as ckpt
 from td3lab.agent import TD3Agent
-from td3lab.buffer import ReplayBuffer
+from td3lab.buffer import Batch, ReplayBuffer
 from td3lab.config import Config, exploration_sigma, from_dict, write_json
 from td3lab.envs import (
     EVAL_STREAM,
@@ -74,6 +74,10 @@ def seed_everything(seed: int) -> None:
 class Trainer:
     """One run: its environments, agent, buffer, counters and run folder."""
 
+    # Collect the step after a critic-only update before running that update (the same
+    # run, in a faster order; see `_can_collect_ahead`). False runs strictly in order.
+    collect_ahead = True
+
     def __init__(self, cfg: Config, out: Path, progress: bool = True) -> None:
         self.cfg = cfg
         self.out = Path(out)
@@ -101,11 +105,12 @@ class Trainer:
         self.resumed_from: int | None = None
         self.resumed_obs: np.ndarray | None = None
         self.stop_signal: int | None = None
+        self.last_log = (0.0, 0)  # (time, updates) at the last train row
         self.lock: IO[str] | None = None
 
     # ---------------------------------------------------------------- the loop
     def run(self) -> None:
-        cfg, agent, buffer = self.cfg, self.agent, self.buffer
+        cfg, buffer = self.cfg, self.buffer
         self._open_logs()
         self.started = time.perf_counter()
         self.write_status("running")
@@ -118,8 +123,14 @@ class Trainer:
             smoothing=0.05,
         )
         self._begin_episode()
-        last_log_time, last_log_updates = time.perf_counter(), agent.updates
+        self.last_log = (time.perf_counter(), self.agent.updates)
         handlers = self._catch_signals()
+
+        def collect() -> None:
+            if self._collect():  # an episode ended
+                bar.set_postfix_str(self._postfix(), refresh=False)
+            bar.update(1)
+
         try:
             while self.step < cfg.total_steps:
                 if self.stop_signal is not None:
@@ -133,62 +144,29 @@ class Trainer:
                 ):
                     self.save_checkpoint()
 
-                # Act: uniform random actions until learning starts, then μ(s) + Gaussian noise.
-                sigma = exploration_sigma(cfg, self.step)
-                if self.step < cfg.learning_starts:
-                    action = self.rng.uniform(-1.0, 1.0, agent.act_dim)
-                else:
-                    action = agent.policy(self.obs) + self.rng.normal(0.0, sigma, agent.act_dim)
-                    action = np.clip(action, -1.0, 1.0)
-                next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
-                buffer.add(self.obs, action, reward, next_obs, terminated)
-                self.obs = next_obs
-                self.ep_return += float(reward)
-                self.ep_actions.append(action)
-                self.step += 1
-
-                if terminated or truncated:
-                    row = {
-                        "step": self.step,
-                        "episode": self.episode,
-                        "return": self.ep_return,
-                        "length": len(self.ep_actions),
-                        "exploration_sigma": sigma,
-                        "wall_time": self.wall_time(),
-                    }
-                    self.logs["episodes"].write(row)
-                    self.tb.scalars("episode", row, self.step)
-                    self.last_return = self.ep_return
-                    self.episode += 1
-                    self._begin_episode()
-                    bar.set_postfix_str(self._postfix(), refresh=False)
+                collect()
 
                 # Learn: one update per environment step once past the random phase
                 # (with train_freq K > 1: K updates back to back every K steps).
                 if self.step >= cfg.learning_starts and self.step % cfg.train_freq == 0:
-                    for _ in range(cfg.train_freq):
-                        agent.update(buffer.sample(cfg.batch_size))
-                        if agent.updates % cfg.log_every != 0:
-                            continue
-                        now = time.perf_counter()
-                        row = {
-                            "step": self.step,
-                            "updates": agent.updates,
-                            **agent.stats.read(cfg.n_critics),
-                            "updates_per_s": (agent.updates - last_log_updates)
-                            / (now - last_log_time),
-                            "wall_time": self.wall_time(),
-                        }
-                        last_log_time, last_log_updates = now, agent.updates
-                        self.logs["train"].write(row)
-                        self.tb.scalars("train", row, self.step)
+                    batches = [
+                        (self.step, buffer.sample(cfg.batch_size)) for _ in range(cfg.train_freq)
+                    ]
+                    # A critic-only update leaves the actor as it is, so the next step's
+                    # action does not wait for it: collect that step first and run both
+                    # updates back to back. The same run in another order, which switches
+                    # half as often between updates and environment steps (docs/speed.md).
+                    if self._can_collect_ahead():
+                        collect()
+                        batches.append((self.step, buffer.sample(cfg.batch_size)))
+                    for step, batch in batches:
+                        self._learn(step, batch)
 
                 if cfg.eval_episodes > 0 and (
                     self.step % cfg.eval_every == 0 or self.step == cfg.total_steps
                 ):
                     self._evaluate()
                     bar.set_postfix_str(self._postfix(), refresh=False)
-                bar.update(1)
             self.save_checkpoint()
             self.write_status("finished")
         finally:
@@ -196,6 +174,73 @@ class Trainer:
                 signal.signal(signum, handler)
             bar.close()
             self._close_logs()
+
+    def _collect(self) -> bool:
+        """One environment step, stored; the episode's row when it ends (then True)."""
+        cfg, agent = self.cfg, self.agent
+        # Act: uniform random actions until learning starts, then μ(s) + Gaussian noise.
+        sigma = exploration_sigma(cfg, self.step)
+        if self.step < cfg.learning_starts:
+            action = self.rng.uniform(-1.0, 1.0, agent.act_dim)
+        else:
+            action = agent.policy(self.obs) + self.rng.normal(0.0, sigma, agent.act_dim)
+            action = np.clip(action, -1.0, 1.0)
+        next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
+        self.buffer.add(self.obs, action, reward, next_obs, terminated)
+        self.obs = next_obs
+        self.ep_return += float(reward)
+        self.ep_actions.append(action)
+        self.step += 1
+        if terminated or truncated:
+            row = {
+                "step": self.step,
+                "episode": self.episode,
+                "return": self.ep_return,
+                "length": len(self.ep_actions),
+                "exploration_sigma": sigma,
+                "wall_time": self.wall_time(),
+            }
+            self.logs["episodes"].write(row)
+            self.tb.scalars("episode", row, self.step)
+            self.last_return = self.ep_return
+            self.episode += 1
+            self._begin_episode()
+            return True
+        return False
+
+    def _learn(self, step: int, batch: Batch) -> None:
+        """One update on `batch`, sampled at `step`; every `log_every` updates, a train row."""
+        agent = self.agent
+        agent.update(batch)
+        if agent.updates % self.cfg.log_every != 0:
+            return
+        now = time.perf_counter()
+        last_time, last_updates = self.last_log
+        row = {
+            "step": step,
+            "updates": agent.updates,
+            **agent.stats.read(self.cfg.n_critics),
+            "updates_per_s": (agent.updates - last_updates) / (now - last_time),
+            "wall_time": self.wall_time(),
+        }
+        self.last_log = (now, agent.updates)
+        self.logs["train"].write(row)
+        self.tb.scalars("train", row, step)
+
+    def _can_collect_ahead(self) -> bool:
+        """Whether the next step may be collected before this step's update: the update
+        leaves the actor as it is (not an actor update), and nothing between the two steps
+        reads the critics or saves the run (an evaluation, a checkpoint, a stop)."""
+        cfg, step = self.cfg, self.step
+        return (
+            self.collect_ahead
+            and cfg.train_freq == 1
+            and (self.agent.updates + 1) % cfg.policy_delay != 0
+            and step < cfg.total_steps
+            and not (cfg.eval_episodes > 0 and step % cfg.eval_every == 0)
+            and not (cfg.checkpoint_every and step % cfg.checkpoint_every == 0)
+            and self.stop_signal is None
+        )
 
     def _begin_episode(self) -> None:
         """Reset with the episode's own seed; on resume, replay its actions so far."""
