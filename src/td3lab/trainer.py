@@ -137,11 +137,7 @@ class Trainer:
                     self.save_checkpoint()
                     self.write_status("interrupted")
                     raise Interrupted(self.stop_signal, self.step)
-                if (
-                    cfg.checkpoint_every
-                    and self.step % cfg.checkpoint_every == 0
-                    and (self.step > (self.resumed_from or 0))
-                ):
+                if self._checkpoint_due(self.step):
                     self.save_checkpoint()
 
                 collect()
@@ -162,9 +158,7 @@ class Trainer:
                     for step, batch in batches:
                         self._learn(step, batch)
 
-                if cfg.eval_episodes > 0 and (
-                    self.step % cfg.eval_every == 0 or self.step == cfg.total_steps
-                ):
+                if self._eval_due(self.step):
                     self._evaluate()
                     bar.set_postfix_str(self._postfix(), refresh=False)
             self.save_checkpoint()
@@ -237,10 +231,20 @@ class Trainer:
             and cfg.train_freq == 1
             and (self.agent.updates + 1) % cfg.policy_delay != 0
             and step < cfg.total_steps
-            and not (cfg.eval_episodes > 0 and step % cfg.eval_every == 0)
-            and not (cfg.checkpoint_every and step % cfg.checkpoint_every == 0)
+            and not self._eval_due(step)
+            and not self._checkpoint_due(step)
             and self.stop_signal is None
         )
+
+    def _checkpoint_due(self, step: int) -> bool:
+        """Whether a checkpoint follows step `step`'s update (not the one resumed from)."""
+        every = self.cfg.checkpoint_every
+        return bool(every) and step % every == 0 and step > (self.resumed_from or 0)
+
+    def _eval_due(self, step: int) -> bool:
+        """Whether an evaluation follows step `step`'s update."""
+        cfg = self.cfg
+        return cfg.eval_episodes > 0 and (step % cfg.eval_every == 0 or step == cfg.total_steps)
 
     def _begin_episode(self) -> None:
         """Reset with the episode's own seed; on resume, replay its actions so far."""
