@@ -247,9 +247,9 @@ def test_bad_checkpoints_are_one_clear_error(tmp_path, reference):
         r = run_cli("eval", str(reference), "--checkpoint", str(path), "--episodes", "1")
         assert r.returncode == 2, (name, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1, (name, r.stderr)
-        assert "not a readable td3lab checkpoint" in r.stderr or "not a td3lab" in r.stderr, (
-            r.stderr
-        )
+        # A td3lab file cut short is damaged; anything else is not a td3lab file at all.
+        expected = "is damaged" if name == "truncated" else "is not a"
+        assert expected in r.stderr, (name, r.stderr)
         assert "Traceback" not in r.stderr
     assert not marker.exists(), "a checkpoint ran code"
 
@@ -418,6 +418,11 @@ def test_bipedal_walker_resumes_exactly_mid_episode(tmp_path):
     ref = tmp_path / "ref"
     r = run_cli(*train, "--out", str(ref))
     assert r.returncode == 0, r.stderr
+    # A checkpoint step at which no episode ends: where episodes end depends on the CPU's
+    # arithmetic (a learned policy acts from step 200), so it is read from the reference.
+    with open(ref / "episodes.csv") as f:
+        ends = {int(r["step"]) for r in csv.DictReader(f)}
+    kill_at = next(s for s in (740, 1110, 370) if s not in ends)
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "td3lab", *train, "--out", str(out), "--no-progress"],
@@ -426,7 +431,7 @@ def test_bipedal_walker_resumes_exactly_mid_episode(tmp_path):
     )
     deadline = time.time() + 120
     while not any(
-        p.name.startswith("step-000000740")
+        p.name.startswith(f"step-{kill_at:09d}")
         for p in (out / "checkpoints").glob("*")
         if (out / "checkpoints").is_dir()
     ):

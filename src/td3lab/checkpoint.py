@@ -6,13 +6,19 @@ the config and the run's counters as JSON. One file is written atomically (tempo
 file, then rename), so a kill at any moment leaves the previous checkpoint whole.
 
 Loading parses only the safetensors header and raw tensor bytes: a file from a stranger
-can be wrong, but it cannot run code.
+can be wrong, but it cannot run code. Every file carries a SHA-256 of its tensors and
+metadata, checked on every read, so that bit rot or an incomplete copy is told apart from
+a file that is wrong by construction (docs/checkpoints.md).
 """
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
+import os
 import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,8 +31,11 @@ from td3lab.config import Config, from_dict
 from td3lab.errors import UsageError
 from td3lab.logging import atomic_path
 
-FORMAT = "td3lab-checkpoint-1"
-POLICY_FORMAT = "td3lab-policy-1"
+FORMAT = "td3lab-checkpoint-2"
+POLICY_FORMAT = "td3lab-policy-2"
+# Formats of earlier td3lab versions: refused with a line that says so, never misread.
+OLD_FORMATS = ("td3lab-checkpoint-1", "td3lab-policy-1")
+HASH_KEY = "sha256"
 CHECKPOINT_DIR = "checkpoints"
 BEST_FILE = "best.safetensors"
 _NAME = re.compile(r"^step-(\d+)\.safetensors$")
@@ -53,13 +62,39 @@ def remove_stale_temporaries(run: Path) -> None:
                 p.unlink(missing_ok=True)
 
 
+class DamagedFile(UsageError):
+    """A td3lab file whose content is not what was written: its hash does not match, or it
+    was cut short. A resume falls back to an earlier checkpoint past one of these."""
+
+
+def content_hash(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
+    """SHA-256 of every tensor (name, dtype, shape, bytes) and every metadata entry but
+    the hash itself, in sorted order."""
+    h = hashlib.sha256()
+    for key in sorted(metadata):
+        if key != HASH_KEY:
+            h.update(json.dumps([key, metadata[key]]).encode())
+    for key in sorted(tensors):
+        t = tensors[key].detach().contiguous().cpu()
+        h.update(json.dumps([key, str(t.dtype), list(t.shape)]).encode())
+        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
+    return h.hexdigest()
+
+
 def write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, Any]) -> None:
-    """Atomically write tensors plus JSON metadata (each value serialised separately)."""
+    """Atomically write tensors plus JSON metadata (each value serialised separately) and
+    their content hash. A full disk or another OS error is an OSError naming `path`."""
     meta = {k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
     tensors = {k: t.detach().contiguous().cpu() for k, t in tensors.items()}
+    meta[HASH_KEY] = content_hash(tensors, meta)
     # Straight to disk: a serialised copy of a full replay buffer would double peak memory.
     with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), meta)
+        try:
+            save_file(tensors, str(tmp), meta)
+        except Exception as e:  # noqa: BLE001 - safetensors reports OS errors as its own type
+            code = re.search(r"os error (\d+)", str(e))
+            number = int(code.group(1)) if code else errno.EIO
+            raise OSError(number, os.strerror(number), str(path)) from None
 
 
 @dataclass
@@ -81,9 +116,26 @@ class Loaded:
         return from_dict(values)
 
 
+def _header_format(path: Path) -> str | None:
+    """The format named in a safetensors header, read as JSON without the tensors: what
+    tells a td3lab file cut short from a file that never was one."""
+    try:
+        with open(path, "rb") as f:
+            (size,) = struct.unpack("<Q", f.read(8))
+            if size > 100 * 2**20:
+                return None
+            header = json.loads(f.read(size))
+        return header.get("__metadata__", {}).get("format")
+    except (OSError, struct.error, ValueError, AttributeError, UnicodeDecodeError):
+        return None
+
+
 def read(path: Path, formats: tuple[str, ...] = (FORMAT, POLICY_FORMAT)) -> Loaded:
-    """Read a td3lab safetensors file; anything else is one clear UsageError."""
+    """Read a td3lab safetensors file and check its content hash; anything else is one
+    clear UsageError (a DamagedFile for a td3lab file that is not as it was written)."""
     path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{path} is a folder, not a checkpoint file")
     if not path.is_file():
         raise UsageError(f"checkpoint not found: {path}")
     try:
@@ -92,9 +144,19 @@ def read(path: Path, formats: tuple[str, ...] = (FORMAT, POLICY_FORMAT)) -> Load
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # noqa: BLE001 - any parse failure of a foreign file is the user's
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if _header_format(path) in formats:
+            raise DamagedFile(f"{path} is damaged: cut short or corrupted ({first})") from None
         raise UsageError(f"{path} is not a readable td3lab checkpoint ({first})") from None
-    if metadata.get("format") not in formats:
-        raise UsageError(f"{path} is not a td3lab checkpoint (format {metadata.get('format')!r})")
+    found = metadata.get("format")
+    if found in OLD_FORMATS:
+        raise UsageError(
+            f"{path} was written by an earlier td3lab (format {found}); this version reads "
+            f"{' and '.join(formats)} only: train again, or use the td3lab that wrote it"
+        )
+    if found not in formats:
+        raise UsageError(f"{path} is not a td3lab checkpoint (format {found!r})")
+    if metadata.get(HASH_KEY) != content_hash(tensors, metadata):
+        raise DamagedFile(f"{path} is damaged: its content does not match its SHA-256")
     return Loaded(path, tensors, metadata)
 
 
@@ -173,19 +235,36 @@ def save_policy(path: Path, agent: Any, cfg: Config, info: dict[str, Any]) -> No
     )
 
 
-def load_agent(path: Path, device: torch.device | None = None) -> tuple[Config, Any, Loaded]:
-    """A TD3Agent with the actor and critics of a checkpoint or best-policy file."""
+def load_agent(
+    path: Path, device: torch.device | None = None, env_id: str | None = None
+) -> tuple[Config, Any, Loaded]:
+    """A TD3Agent with the actor and critics of a checkpoint or best-policy file.
+
+    `env_id` is the id the user gave on the command line, if any: the only way a file's
+    `module:Env` id is made (see `envs.env_id_from_file`)."""
     from td3lab.agent import TD3Agent
-    from td3lab.envs import make_env
+    from td3lab.envs import env_id_from_file, make_env
+    from td3lab.memory import check_fits
 
     loaded = read(path)
     cfg = loaded.config()
+    env_id_from_file(cfg.env_id, path, env_id)
+    device = device or torch.device("cpu")
     env = make_env(cfg.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
-    agent = TD3Agent(cfg, obs_dim, act_dim, device or torch.device("cpu"))
+    check_fits(cfg, obs_dim, act_dim, device, buffer=False)
+    agent = TD3Agent(cfg, obs_dim, act_dim, device)
     load_networks(agent, loaded, ("actor", "critics"))
+    check_finite(loaded.tensors, path, prefix="net.")
     return cfg, agent, loaded
+
+
+def check_finite(tensors: dict[str, torch.Tensor], path: Path, prefix: str = "") -> None:
+    """Every floating-point tensor under `prefix` holds finite values only."""
+    for key, t in tensors.items():
+        if key.startswith(prefix) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise UsageError(f"{path}: {key} holds NaN or infinite values")
 
 
 def resolve_checkpoint(run: Path, which: str) -> Path:

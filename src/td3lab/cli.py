@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from td3lab import allocator, compare, report
-from td3lab.errors import UsageError
+from td3lab.errors import RunFailed, UsageError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,7 +35,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--algo", help="preset: ddpg, td3-1c, td3, td3-3c, td3-new-layers")
     p.add_argument("--config", type=Path, help="TOML config file (see configs/)")
-    p.add_argument("--env", dest="env_id", help="Gymnasium environment id")
+    p.add_argument(
+        "--env",
+        dest="env_id",
+        help="Gymnasium environment id; with --resume, the run's own id, needed when it "
+        "names a module to import (module:Env)",
+    )
     p.add_argument("--seed", type=int)
     p.add_argument("--total-steps", type=int)
     p.add_argument("--device", help="cpu, cuda or auto")
@@ -70,15 +75,18 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         given = [
             f
-            for f in ("algo", "config", "env_id", "seed", "total_steps", "device", "out")
+            for f in ("algo", "config", "seed", "total_steps", "device", "out")
             if getattr(args, f) is not None
         ] + (["set"] if args.sets else [])
         if given or args.force:
             raise UsageError(
                 "--resume takes its config from the run folder; drop the other options"
             )
-        trainer = Trainer.resume(args.resume, progress=not args.no_progress)
+        trainer = Trainer.resume(args.resume, progress=not args.no_progress, env_id=args.env_id)
+        for note in trainer.notes:
+            print(f"td3lab: warning: {note}", file=sys.stderr)
         if trainer.step >= trainer.cfg.total_steps:
+            trainer.complete()
             print(f"td3lab: {args.resume} already finished ({trainer.step} steps)", file=sys.stderr)
             return 0
         print(f"td3lab: resuming {args.resume} at step {trainer.step}", file=sys.stderr)
@@ -111,6 +119,9 @@ def _train(args: argparse.Namespace) -> int:
         )
     try:
         trainer.run()
+    except RunFailed as e:
+        print(f"td3lab: error: {e}", file=sys.stderr)
+        return 1
     except Interrupted as e:
         print(
             f"td3lab: stopped at step {e.step}; checkpoint saved, resume with "
@@ -168,6 +179,12 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("run", type=Path, help="run folder, or a checkpoint/policy file")
         p.add_argument("--checkpoint", default="best", help="best (default), last, or a file path")
+        p.add_argument(
+            "--env",
+            dest="env_id",
+            help="the file's own environment id, needed when it names a module to import "
+            "(module:Env): a file alone never makes td3lab import code",
+        )
 
     p = sub.add_parser("eval", help="evaluate a trained policy; says whether the env is solved")
     common(p)
@@ -210,7 +227,7 @@ def _eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     path = _policy_file(args)
-    cfg, agent, _ = load_agent(path)
+    cfg, agent, _ = load_agent(path, env_id=args.env_id)
     seeds = [episode_seed(args.seed, CLI_EVAL_STREAM, i) for i in range(args.episodes)]
     result = evaluate(agent, cfg.env_id, seeds, cfg.gamma)
     threshold = reward_threshold(cfg.env_id)
@@ -249,7 +266,9 @@ def _record(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
-    cfg, agent, _ = load_agent(_policy_file(args))
+    if args.out.is_dir():
+        raise UsageError(f"--out {args.out} is a folder; name a .mp4 or .gif file")
+    cfg, agent, _ = load_agent(_policy_file(args), env_id=args.env_id)
     result = record_video(
         agent,
         cfg.env_id,
@@ -269,7 +288,9 @@ def _export(args: argparse.Namespace) -> int:
 
     if args.out.suffix != ".safetensors":
         raise UsageError("--out must end in .safetensors")
-    cfg, agent, _ = load_agent(_policy_file(args))
+    if args.out.is_dir():
+        raise UsageError(f"--out {args.out} is a folder; name a .safetensors file")
+    cfg, agent, _ = load_agent(_policy_file(args), env_id=args.env_id)
     env = make_env(cfg.env_id)
     low, high = env.action_space.low.tolist(), env.action_space.high.tolist()
     out = export_policy(agent, cfg, low, high, args.out)

@@ -252,8 +252,10 @@ def train_args(
     config = args.config if config is None else config
     common = ["--threads", str(threads), "--no-progress"]
     if (state or p.state) == "unfinished":
-        # The folder's config.json is the config; train refuses any other option with it.
-        return ["--resume", str(folder), *common]
+        # The folder's config.json is the config; train refuses any other option with it
+        # but --env, which a module:Env id needs (the user's word, not the folder's).
+        env = ["--env", args.env_id] if args.env_id is not None else []
+        return ["--resume", str(folder), *env, *common]
     argv = ["--algo", p.algo, "--seed", str(p.seed), "--out", str(folder)]
     if config is not None:
         argv += ["--config", str(config)]

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import tomllib
 import types
 import typing
@@ -122,6 +124,10 @@ def load_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(f)
     except FileNotFoundError:
         raise UsageError(f"config file not found: {path}") from None
+    except IsADirectoryError:
+        raise UsageError(f"config file {path} is a folder, not a TOML file") from None
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise UsageError(f"config file {path} is not valid TOML: {e}") from None
 
@@ -223,9 +229,61 @@ def resolve(
     return from_dict(values)
 
 
+# The largest integer a TOML file or config.json can hold (TOML integers are 64-bit).
+INT64_MAX = 2**63 - 1
+
+# Upper bounds on sizes, far above any real run, so that an impossible value is refused
+# with one line rather than allocated or looped over; memory is checked separately
+# against the machine (td3lab.memory).
+LIMITS: dict[str, int] = {
+    "total_steps": 10**10,
+    "learning_starts": 10**10,
+    "train_freq": 10**6,
+    "n_critics": 1_000,
+    "policy_delay": 10**6,
+    "batch_size": 10**6,
+    "buffer_size": 10**9,
+    "noise_decay_steps": 10**12,
+    "eval_every": 10**12,
+    "eval_episodes": 100_000,
+    "log_every": 10**12,
+    "checkpoint_every": 10**12,
+    "keep_checkpoints": 1_000,
+    "seed": INT64_MAX,
+}
+MAX_LAYERS = 64
+MAX_WIDTH = 65_536
+# A label or an environment id: what Gymnasium's ids are made of, and nothing that a
+# shell, a path or an HTML page could read as more than text.
+_LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}$")
+_ENV_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.:/-]{0,199}$")
+
+
+def _floats(cls: type, obj: Any, prefix: str = "") -> list[tuple[str, float]]:
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out += _floats(type(value), value, f"{prefix}{f.name}.")
+        elif hints[f.name] is float:
+            out.append((f"{prefix}{f.name}", value))
+    return out
+
+
 def validate(cfg: Config) -> None:
     """Reject impossible values with one sentence each."""
+    for name, value in _floats(Config, cfg):
+        if not math.isfinite(value):
+            raise UsageError(f"{name} must be a finite number, got {value}")
+    for name, limit in LIMITS.items():
+        if getattr(cfg, name) > limit:
+            raise UsageError(f"{name} must be at most {limit:,}, got {getattr(cfg, name):,}")
+    hidden = cfg.network.hidden
+    cuda_n = bool(re.fullmatch(r"cuda:\d{1,2}", cfg.device))
     checks = [
+        (bool(_LABEL.match(cfg.algo)), "algo must be a short label (letters, digits, ._+-)"),
+        (bool(_ENV_ID.match(cfg.env_id)), f"env_id {cfg.env_id!r} is not a Gymnasium id"),
         (cfg.n_critics >= 1, "n_critics must be at least 1"),
         (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
         (cfg.total_steps >= 1, "total_steps must be positive"),
@@ -256,12 +314,17 @@ def validate(cfg: Config) -> None:
         (cfg.keep_checkpoints >= 1, "keep_checkpoints must be at least 1"),
         (cfg.seed >= 0, "seed must be >= 0"),
         (
-            cfg.device in ("cpu", "cuda", "auto") or cfg.device.startswith("cuda:"),
+            cfg.device in ("cpu", "cuda", "auto") or cuda_n,
             "device must be cpu, cuda, cuda:N or auto",
         ),
         (cfg.precision in PRECISIONS, f"precision must be one of {PRECISIONS}"),
-        (len(cfg.network.hidden) >= 1, "network.hidden needs at least one layer"),
-        (all(h >= 1 for h in cfg.network.hidden), "network.hidden sizes must be positive"),
+        (len(hidden) >= 1, "network.hidden needs at least one layer"),
+        (len(hidden) <= MAX_LAYERS, f"network.hidden has at most {MAX_LAYERS} layers"),
+        (all(h >= 1 for h in hidden), "network.hidden sizes must be positive"),
+        (
+            all(h <= MAX_WIDTH for h in hidden),
+            f"network.hidden sizes must be at most {MAX_WIDTH:,}",
+        ),
         (cfg.network.activation in ACTIVATIONS, f"network.activation must be one of {ACTIVATIONS}"),
         (cfg.network.leaky_relu_slope >= 0, "network.leaky_relu_slope must be >= 0"),
     ]

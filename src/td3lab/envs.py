@@ -77,9 +77,29 @@ def episode_env(
     return env, obs
 
 
+def env_id_from_file(env_id: str, source: object, given: str | None = None) -> str:
+    """An environment id read from a file (a checkpoint, a policy, config.json), checked
+    so that the file cannot choose code: Gymnasium imports the module named before a
+    colon (`module:Env-v0`), so such an id is accepted only when the user passes the same
+    id themselves (`given`, from the command line). Any other id names an environment
+    that is already registered, whose code is whatever registered it."""
+    if given is not None and given != env_id:
+        raise UsageError(f"{source} was trained on '{env_id}', not on '{given}'")
+    if ":" in env_id and given is None:
+        raise UsageError(
+            f"{source} names the environment '{env_id}', which imports the module "
+            f"'{env_id.split(':')[0]}'; pass --env {env_id} yourself if you trust it"
+        )
+    return env_id
+
+
+def registered_spec(env_id: str) -> gym.envs.registration.EnvSpec | None:
+    """The registry's spec of an id, without importing anything (`module:` is not loaded:
+    the id is looked up as the module, once imported, would have registered it)."""
+    return gym.registry.get(env_id.rpartition(":")[2])
+
+
 def reward_threshold(env_id: str) -> float | None:
     """The environment's own 'solved' threshold, when it registers one."""
-    try:
-        return gym.spec(env_id).reward_threshold
-    except gym.error.Error:
-        return None
+    spec = registered_spec(env_id)
+    return spec.reward_threshold if spec is not None else None

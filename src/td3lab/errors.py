@@ -1,5 +1,10 @@
-"""The one error type that means "the user asked for something impossible"."""
+"""The error types that the CLI turns into one line on stderr."""
 
 
 class UsageError(Exception):
     """Bad input from the user: the CLI prints its message as one line and exits with 2."""
+
+
+class RunFailed(Exception):
+    """A run that could not go on (a full disk, another OS error while writing): the CLI
+    prints its message as one line and exits with 1. Its last checkpoint is intact."""

@@ -7,6 +7,7 @@ import csv
 import io
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -94,13 +95,27 @@ class CsvLog:
         os.write(self.fd, buf.getvalue().encode())
 
     def write(self, row: dict[str, Any]) -> None:
-        self._write_line([_format(row.get(k)) for k in self.header])
+        try:
+            self._write_line([_format(row.get(k)) for k in self.header])
+        except OSError as e:  # os.write names no file; the message should
+            raise OSError(e.errno, e.strerror, str(self.path)) from None
         self.rows += 1
 
     def close(self) -> None:
         if self.fd >= 0:
             os.close(self.fd)
             self.fd = -1
+
+
+def complete_rows(path: Path) -> int:
+    """Rows of a CSV that end in a newline, header excluded (0 for a missing file)."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    return max(
+        0,
+        sum(1 for line in path.read_bytes().splitlines(keepends=True) if line.endswith(b"\n")) - 1,
+    )
 
 
 def truncate_rows(path: Path, header: list[str], rows: int) -> None:
@@ -125,24 +140,62 @@ def read_csv(path: Path) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(text)))
 
 
+def _quiet_writer_threads() -> None:
+    """TensorBoard's writer thread re-raises an OS error (a full disk) into Python's thread
+    hook, which prints a long traceback; the main thread gets the same error at its next
+    call and reports it as one line, so the thread's copy is dropped."""
+    previous = threading.excepthook
+    if getattr(previous, "td3lab", False):
+        return
+
+    def hook(args: Any) -> None:
+        if isinstance(args.exc_value, OSError) and type(args.thread).__name__.startswith(
+            "_AsyncWriter"
+        ):
+            return
+        previous(args)
+
+    hook.td3lab = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
+
+
 class TensorBoard:
-    """TensorBoard scalars under `tb/`; a no-op when disabled."""
+    """TensorBoard scalars under `tb/`; a no-op when disabled. Its OS errors name the folder."""
 
     def __init__(self, folder: Path | None, purge_step: int | None = None) -> None:
         self.writer = None
+        self.folder = folder
         if folder is not None:
             from torch.utils.tensorboard import SummaryWriter
 
+            _quiet_writer_threads()
             # purge_step makes TensorBoard drop the killed run's events past the checkpoint.
-            self.writer = SummaryWriter(log_dir=str(folder), purge_step=purge_step)
+            with self._naming_errors():
+                self.writer = SummaryWriter(log_dir=str(folder), purge_step=purge_step)
+
+    @contextlib.contextmanager
+    def _naming_errors(self) -> Iterator[None]:
+        try:
+            yield
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(self.folder)) from None
 
     def scalars(self, prefix: str, values: dict[str, Any], step: int) -> None:
         if self.writer is None:
             return
-        for k, v in values.items():
-            if isinstance(v, int | float) and k not in ("step", "wall_time"):
-                self.writer.add_scalar(f"{prefix}/{k}", v, step)
+        with self._naming_errors():
+            for k, v in values.items():
+                if isinstance(v, int | float) and k not in ("step", "wall_time"):
+                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
 
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
+    def close(self, quiet: bool = False) -> None:
+        """Flush and close; `quiet` after a failure, when the writer's error is known."""
+        writer, self.writer = self.writer, None
+        if writer is None:
+            return
+        try:
+            with self._naming_errors():
+                writer.close()
+        except OSError:
+            if not quiet:
+                raise

@@ -6,8 +6,11 @@ on the Trainer, so that a checkpoint can hold it and `resume` can put it back.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import fcntl
 import json
+import math
 import platform
 import random
 import signal
@@ -30,11 +33,12 @@ from td3lab.envs import (
     EVAL_STREAM,
     TRAIN_STREAM,
     ActionScaler,
+    env_id_from_file,
     episode_env,
     episode_seed,
     make_env,
 )
-from td3lab.errors import UsageError
+from td3lab.errors import RunFailed, UsageError
 from td3lab.evaluation import evaluate
 from td3lab.logging import (
     EPISODES_HEADER,
@@ -42,8 +46,10 @@ from td3lab.logging import (
     TRAIN_HEADER,
     CsvLog,
     TensorBoard,
+    complete_rows,
     truncate_rows,
 )
+from td3lab.memory import check_fits
 
 LOGS = {"episodes": EPISODES_HEADER, "evals": EVALS_HEADER, "train": TRAIN_HEADER}
 
@@ -87,6 +93,7 @@ class Trainer:
         self.scale = ActionScaler(self.env.action_space)
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
+        check_fits(cfg, obs_dim, act_dim, self.device)  # before the buffer is allocated
         seed_everything(cfg.seed)
         self.agent = TD3Agent(cfg, obs_dim, act_dim, self.device)
         self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, self.device, cfg.seed + 2)
@@ -107,13 +114,17 @@ class Trainer:
         self.stop_signal: int | None = None
         self.last_log = (0.0, 0)  # (time, updates) at the last train row
         self.lock: IO[str] | None = None
+        self.logs: dict[str, CsvLog] = {}
+        self.tb: TensorBoard | None = None
+        self.started = time.perf_counter()
+        self.csv_rows = dict.fromkeys(LOGS, 0)  # rows the checkpoint resumed from had seen
+        self.last_checkpoint: int | None = None  # step of the latest checkpoint on disk
+        self.notes: list[str] = []  # one line each, for the user: what resume fell back from
 
     # ---------------------------------------------------------------- the loop
     def run(self) -> None:
         cfg, buffer = self.cfg, self.buffer
-        self._open_logs()
         self.started = time.perf_counter()
-        self.write_status("running")
         bar = tqdm(
             total=cfg.total_steps,
             initial=self.step,
@@ -122,9 +133,7 @@ class Trainer:
             dynamic_ncols=True,
             smoothing=0.05,
         )
-        self._begin_episode()
-        self.last_log = (time.perf_counter(), self.agent.updates)
-        handlers = self._catch_signals()
+        handlers: dict[int, Any] = {}
 
         def collect() -> None:
             if self._collect():  # an episode ended
@@ -132,6 +141,11 @@ class Trainer:
             bar.update(1)
 
         try:
+            self._open_logs()
+            self.write_status("running")
+            self._begin_episode()
+            self.last_log = (time.perf_counter(), self.agent.updates)
+            handlers = self._catch_signals()
             while self.step < cfg.total_steps:
                 if self.stop_signal is not None:
                     self.save_checkpoint()
@@ -162,12 +176,32 @@ class Trainer:
                     self._evaluate()
                     bar.set_postfix_str(self._postfix(), refresh=False)
             self.save_checkpoint()
+            self.tb.close()  # the last flush of TensorBoard: its errors count before "finished"
             self.write_status("finished")
+        except OSError as e:  # a full disk, a folder removed under the run: one line
+            raise self._failed(e) from None
         finally:
             for signum, handler in handlers.items():
                 signal.signal(signum, handler)
             bar.close()
-            self._close_logs()
+            self._close_logs(quiet=True)
+
+    def _failed(self, error: OSError) -> RunFailed:
+        """run.json says why the run stopped; the error says it in one line."""
+        if error.errno == errno.ENOSPC:
+            reason = "no space left on device"
+        else:
+            reason = error.strerror or type(error).__name__
+        where = f" writing {error.filename}" if error.filename else ""
+        kept = (
+            f"the last checkpoint at step {self.last_checkpoint} is intact"
+            if self.last_checkpoint is not None
+            else "no checkpoint had been written"
+        )
+        message = f"{reason}{where}; {kept}"
+        with contextlib.suppress(OSError):  # the disk may still be full
+            self.write_status("failed", reason=message)
+        return RunFailed(message)
 
     def _collect(self) -> bool:
         """One environment step, stored; the episode's row when it ends (then True)."""
@@ -307,23 +341,27 @@ class Trainer:
         self.logs = {name: CsvLog(self.out / f"{name}.csv", h) for name, h in LOGS.items()}
         self.tb = TensorBoard(self.out / "tb", purge_step=self.resumed_from)
 
-    def _close_logs(self) -> None:
+    def _close_logs(self, quiet: bool = False) -> None:
+        """Close what is open (again is a no-op); `quiet` after a failure already reported."""
         for log in self.logs.values():
             log.close()
-        self.tb.close()
-        self.lock.close()
-        self.lock = None
+        if self.tb is not None:
+            self.tb.close(quiet=quiet)
+        if self.lock is not None:
+            self.lock.close()
+            self.lock = None
 
     def wall_time(self) -> float:
         return self.wall_offset + time.perf_counter() - self.started
 
-    def write_status(self, status: str) -> None:
+    def write_status(self, status: str, reason: str | None = None) -> None:
         wall = self.wall_time()
         best = self.best_eval
         write_json(
             self.out / "run.json",
             {
                 "status": status,
+                "reason": reason,
                 "algo": self.cfg.algo,
                 "env_id": self.cfg.env_id,
                 "seed": self.cfg.seed,
@@ -405,11 +443,26 @@ class Trainer:
         ckpt.write(
             path, tensors, {"format": ckpt.FORMAT, "config": self.cfg.to_dict(), "state": state}
         )
-        for old in ckpt.list_checkpoints(self.out)[: -self.cfg.keep_checkpoints]:
-            old.unlink(missing_ok=True)
+        self.last_checkpoint = self.step
+        self._prune()
         return path
 
+    def _prune(self) -> None:
+        for old in ckpt.list_checkpoints(self.out)[: -self.cfg.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+
+    def complete(self) -> None:
+        """Finish a run whose final checkpoint exists: a kill between that checkpoint and
+        run.json leaves it "running" with a surplus checkpoint until this is done."""
+        self.started = time.perf_counter()
+        self._prune()
+        self.write_status("finished")
+        self._close_logs()
+
     def load_checkpoint(self, path: Path) -> None:
+        """Put the run back as the checkpoint saw it, after checking every value in it
+        against this run's config and against each other (`check_state`): a damaged or
+        rewritten file is refused before any file of the run is touched."""
         loaded = ckpt.read(path, formats=(ckpt.FORMAT,))
         if loaded.json("config") != self.cfg.to_dict():
             raise UsageError(
@@ -418,6 +471,7 @@ class Trainer:
         state = loaded.json("state")
         t = loaded.tensors
         agent, buf = self.agent, self.buffer
+        check_state(self, state, t, path)
         try:
             ckpt.load_networks(agent, loaded, tuple(agent.networks()))
             ckpt.load_optimizer(
@@ -427,15 +481,8 @@ class Trainer:
                 agent.critic_optimizer, "critic", loaded, state["optimizer_groups"]["critic"]
             )
             n = t["buffer.obs"].shape[0]
-            if n > buf.capacity:
-                raise UsageError(f"{path}: replay buffer larger than buffer_size")
-            for name in ("obs", "actions", "rewards", "next_obs", "terminated"):
+            for name in BUFFER_FIELDS:
                 target = getattr(buf, name)
-                if (
-                    t[f"buffer.{name}"].shape[1:] != target.shape[1:]
-                    or t[f"buffer.{name}"].shape[0] != n
-                ):
-                    raise UsageError(f"{path}: replay buffer '{name}' has the wrong shape")
                 target[:n] = t[f"buffer.{name}"].to(target.device)
             buf.size, buf.pos = n, int(state["buffer_pos"])
             torch.set_rng_state(t["rng.torch"])
@@ -458,35 +505,247 @@ class Trainer:
             self.csv_rows = state["csv_rows"]
         except UsageError:
             raise
-        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        except (KeyError, TypeError, ValueError, RuntimeError, OverflowError) as e:
             raise UsageError(f"{path} is an incomplete or damaged checkpoint ({e!r})") from None
-        self.resumed_from = self.step
+        self.resumed_from = self.last_checkpoint = self.step
 
     @classmethod
-    def resume(cls, run: Path, progress: bool = True) -> Trainer:
-        """A Trainer that carries on a run folder from its latest checkpoint."""
+    def resume(cls, run: Path, progress: bool = True, env_id: str | None = None) -> Trainer:
+        """A Trainer that carries on a run folder from its latest intact checkpoint.
+
+        A checkpoint whose content hash fails (bit rot, a copy cut short) is set aside as
+        `NAME.damaged` and the one before it is used, with a line in `notes`; any other
+        fault of a checkpoint or of the folder is refused before a file is changed.
+        `env_id` is the id the user gave on the command line (see `env_id_from_file`)."""
         run = Path(run)
+        if not run.exists():
+            raise UsageError(f"{run} does not exist")
+        if not run.is_dir():
+            raise UsageError(f"{run} is not a run folder (it is a file)")
         config_path = run / "config.json"
         if not config_path.is_file():
             raise UsageError(f"{run} is not a td3lab run folder (no config.json)")
         try:
             values = json.loads(config_path.read_text())
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, UnicodeDecodeError):
             raise UsageError(f"{config_path} is not valid JSON") from None
+        if not isinstance(values, dict):
+            raise UsageError(f"{config_path} holds no config")
         cfg = from_dict(values)
+        env_id_from_file(cfg.env_id, config_path, env_id)
         trainer = cls(cfg, run, progress=progress)
         trainer.lock = lock_run_folder(run)  # before touching any file of the run
-        ckpt.remove_stale_temporaries(run)
         found = ckpt.list_checkpoints(run)
-        if found:
-            trainer.load_checkpoint(found[-1])
-            rows = trainer.csv_rows
-        else:  # killed before its first checkpoint: start over in the same folder
-            trainer.resumed_from = 0
-            rows = dict.fromkeys(LOGS, 0)
+        damaged: list[tuple[Path, str]] = []
+        for path in reversed(found):
+            try:
+                trainer.load_checkpoint(path)
+                break
+            except ckpt.DamagedFile as e:
+                damaged.append((path, str(e)))
+        else:
+            if found:
+                raise UsageError(f"{damaged[0][1]}, and no earlier checkpoint is intact")
+            trainer.resumed_from = 0  # killed before its first checkpoint: start over
+        rows = trainer.csv_rows
+        for name in LOGS:
+            on_disk = complete_rows(run / f"{name}.csv")
+            if on_disk < rows[name]:
+                raise UsageError(
+                    f"{run / name}.csv has {on_disk} rows, its checkpoint saw {rows[name]}"
+                )
+        # Everything is checked: from here on the folder is changed.
+        ckpt.remove_stale_temporaries(run)
+        for path, why in damaged:
+            path.rename(path.with_name(path.name + ".damaged"))
+            trainer.notes.append(
+                f"{why}; set aside as {path.name}.damaged, resuming from step {trainer.step}"
+            )
         for name, header in LOGS.items():
             truncate_rows(run / f"{name}.csv", header, rows[name])
         return trainer
+
+
+BUFFER_FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
+
+
+def expected_counts(cfg: Config, step: int) -> dict[str, int]:
+    """What a run's counters are after `step` steps: the loop's schedule, counted."""
+    first = max(cfg.learning_starts, 1)  # the first step whose update may run
+    rounds = step // cfg.train_freq - (first - 1) // cfg.train_freq if step >= first else 0
+    updates = rounds * cfg.train_freq
+    actor_updates = updates // cfg.policy_delay
+    logged = updates // cfg.log_every * cfg.log_every  # updates at the last train row
+    evaluations = 0
+    if cfg.eval_episodes > 0:
+        evaluations = step // cfg.eval_every
+        evaluations += step == cfg.total_steps and step % cfg.eval_every != 0
+    return {
+        "updates": updates,
+        "actor_updates": actor_updates,
+        "stats_critic": updates - logged,
+        "stats_actor": actor_updates - logged // cfg.policy_delay,
+        "train_rows": updates // cfg.log_every,
+        "evaluations": evaluations,
+        "buffer_size": min(step, cfg.buffer_size),
+        "buffer_pos": step % cfg.buffer_size,
+    }
+
+
+def _is_int(v: Any, lo: int = 0, hi: int = 2**63 - 1) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+
+
+def _is_float(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: Path) -> None:
+    """A checkpoint's state and tensors against the trainer's config and shapes, and its
+    counters against each other: one UsageError naming the first value that is wrong."""
+    cfg, agent, buf = trainer.cfg, trainer.agent, trainer.buffer
+
+    def need(ok: bool, what: str) -> None:
+        if not ok:
+            raise UsageError(f"{path}: {what}")
+
+    need(isinstance(state, dict), "no checkpoint state")
+    keys = {
+        "step", "episode", "evaluations", "updates", "actor_updates", "stats_counts",
+        "best_eval", "last_return", "last_eval", "wall_time", "ep_return", "buffer_pos",
+        "numpy_rng", "python_rng", "optimizer_groups", "csv_rows",
+    }  # fmt: skip
+    need(set(state) == keys, f"checkpoint state has the keys {sorted(set(state) ^ keys)} wrong")
+    step = state["step"]
+    need(_is_int(step, 0, cfg.total_steps), f"step {step!r} is not in [0, {cfg.total_steps}]")
+    need(_is_int(state["episode"], 0, step), f"episode {state['episode']!r} is impossible")
+    counts = expected_counts(cfg, step)
+    for key in ("updates", "actor_updates", "evaluations", "buffer_pos"):
+        need(
+            state[key] == counts[key],
+            f"{key} {state[key]!r} should be {counts[key]} at step {step}",
+        )
+    need(
+        state["stats_counts"] == [counts["stats_critic"], counts["stats_actor"]],
+        f"stats_counts {state['stats_counts']!r} do not match step {step}",
+    )
+    rows = state["csv_rows"]
+    need(
+        rows
+        == {
+            "episodes": state["episode"],
+            "evals": counts["evaluations"],
+            "train": counts["train_rows"],
+        },
+        f"csv_rows {rows!r} do not match the run's counters",
+    )
+    evaluated = counts["evaluations"] > 0
+    best = state["best_eval"]
+    need(
+        best is None
+        if not evaluated
+        else isinstance(best, list)
+        and len(best) == 2
+        and _is_float(best[0])
+        and _is_int(best[1], 1, step),
+        f"best_eval {best!r} is impossible",
+    )
+    need(
+        state["last_eval"] is None if not evaluated else _is_float(state["last_eval"]),
+        f"last_eval {state['last_eval']!r} is impossible",
+    )
+    need(
+        state["last_return"] is None if state["episode"] == 0 else _is_float(state["last_return"]),
+        f"last_return {state['last_return']!r} is impossible",
+    )
+    for key in ("wall_time", "ep_return"):
+        need(_is_float(state[key]), f"{key} {state[key]!r} is not a finite number")
+    need(state["wall_time"] >= 0, "wall_time is negative")
+    np_rng = state["numpy_rng"]
+    need(
+        isinstance(np_rng, dict)
+        and np_rng.get("bit_generator") == type(trainer.rng.bit_generator).__name__
+        and set(np_rng) == set(trainer.rng.bit_generator.state),
+        "numpy_rng is not a state of this generator",
+    )
+    py_rng = state["python_rng"]
+    need(
+        isinstance(py_rng, list)
+        and len(py_rng) == 3
+        and py_rng[0] == 3
+        and isinstance(py_rng[1], list)
+        and len(py_rng[1]) == 625
+        and all(_is_int(x, 0, 2**32) for x in py_rng[1])
+        and (py_rng[2] is None or _is_float(py_rng[2])),
+        "python_rng is not a state of Python's generator",
+    )
+    groups = state["optimizer_groups"]
+    need(isinstance(groups, dict) and set(groups) == {"actor", "critic"}, "optimizer_groups wrong")
+    for name, opt in (("actor", agent.actor_optimizer), ("critic", agent.critic_optimizer)):
+        fresh = json.loads(json.dumps(opt.state_dict()["param_groups"]))
+        if groups[name] != fresh:
+            plain = (
+                all(
+                    isinstance(g, dict)
+                    and not (g.get("amsgrad") or g.get("maximize") or g.get("weight_decay"))
+                    for g in groups[name]
+                )
+                if isinstance(groups[name], list)
+                else True
+            )
+            need(plain, f"optimizer '{name}' is not plain Adam")
+            need(False, f"optimizer '{name}' settings do not match this config")
+
+    # Tensors: exactly the expected names, shapes and dtypes; finite where they must be.
+    n, k = counts["buffer_size"], None
+    obs_dim, act_dim = buf.obs.shape[1], agent.act_dim
+    shapes = {
+        "buffer.obs": ((n, obs_dim), torch.float32),
+        "buffer.actions": ((n, act_dim), torch.float32),
+        "buffer.rewards": ((n,), torch.float32),
+        "buffer.next_obs": ((n, obs_dim), torch.float32),
+        "buffer.terminated": ((n,), torch.float32),
+        "rng.torch": (tuple(torch.get_rng_state().shape), torch.uint8),
+        "rng.agent": (tuple(agent.generator.get_state().shape), torch.uint8),
+        "rng.buffer": (tuple(buf.generator.get_state().shape), torch.uint8),
+        "stats.sums": (tuple(agent.stats.sums.shape), agent.stats.sums.dtype),
+        "episode.obs": ((obs_dim,), None),
+    }
+    for key, (shape, dtype) in shapes.items():
+        need(key in t, f"tensor {key} is missing")
+        need(
+            tuple(t[key].shape) == shape,
+            f"tensor {key} has shape {tuple(t[key].shape)}, not {shape}",
+        )
+        need(dtype is None or t[key].dtype == dtype, f"tensor {key} has dtype {t[key].dtype}")
+    need("episode.actions" in t, "tensor episode.actions is missing")
+    k = t["episode.actions"].shape[0]
+    need(
+        tuple(t["episode.actions"].shape) == (k, act_dim) and k <= step,
+        f"tensor episode.actions has shape {tuple(t['episode.actions'].shape)}",
+    )
+    optimizer_keys = set()
+    for name, opt, stepped in (
+        ("actor", agent.actor_optimizer, counts["actor_updates"] > 0),
+        ("critic", agent.critic_optimizer, counts["updates"] > 0),
+    ):
+        params = [p for g in opt.param_groups for p in g["params"]]
+        if stepped:
+            optimizer_keys |= {
+                f"opt.{name}.{i}.{f}"
+                for i in range(len(params))
+                for f in ("step", "exp_avg", "exp_avg_sq")
+            }
+    network_keys = set(ckpt.network_tensors(agent, tuple(agent.networks())))
+    expected = set(shapes) | {"episode.actions"} | optimizer_keys | network_keys
+    need(set(t) == expected, f"tensors {sorted(set(t) ^ expected)[:3]} are unexpected or missing")
+    for key, value in t.items():
+        if value.is_floating_point():
+            need(bool(torch.isfinite(value).all()), f"{key} holds NaN or infinite values")
+    for key in ("buffer.actions", "episode.actions"):
+        need(bool((t[key].abs() <= 1).all()), f"{key} holds actions outside [-1, 1]")
+    terminated = t["buffer.terminated"]
+    need(bool(((terminated == 0) | (terminated == 1)).all()), "buffer.terminated is not 0 or 1")
 
 
 def lock_run_folder(folder: Path) -> IO[str]:

@@ -37,12 +37,9 @@ NAN = float("nan")
 
 def env_threshold(env_id: str) -> float | None:
     """The environment's own "solved" return from gymnasium's registry, if it has one."""
-    try:
-        import gymnasium
+    from td3lab.envs import reward_threshold
 
-        value = gymnasium.spec(env_id).reward_threshold
-    except Exception:  # an unregistered or custom id simply has no threshold
-        return None
+    value = reward_threshold(env_id)  # looked up without importing the id's module
     return float(value) if value is not None else None
 
 

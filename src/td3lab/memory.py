@@ -1,0 +1,116 @@
+"""How much memory a config needs, checked against the machine before anything is allocated.
+
+A replay buffer of `buffer_size` transitions is allocated whole when a run starts, and a
+checkpoint serialises it into a second copy while it is written (safetensors builds the
+bytes of every tensor before writing them), so a config that does not fit would otherwise
+grow until the kernel kills it, taking whatever else runs on the machine with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from td3lab.config import Config
+from td3lab.errors import UsageError
+
+GIB = 2**30
+FLOAT_BYTES = 4
+# Copies of every parameter while training: online and target weights, the gradient,
+# Adam's two moments, and a bfloat16 or compiled copy.
+PARAM_COPIES = 6
+# Room for what is not counted one by one (compiled graphs, allocator slack).
+MARGIN = 256 * 2**20
+
+
+def mlp_parameters(inputs: int, hidden: list[int], outputs: int, batch_norm: bool) -> int:
+    sizes = [inputs, *hidden, outputs]
+    weights = sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    return weights + (4 * sum(hidden) if batch_norm else 0)
+
+
+@dataclass
+class Need:
+    """Bytes a run needs, by part."""
+
+    buffer: int  # the replay buffer, once
+    networks: int  # actor, critics, targets, gradients and Adam state
+    batch: int  # one update's activations
+
+    def host(self, device: torch.device) -> int:
+        """Bytes of main memory: the buffer twice (it is serialised for a checkpoint)."""
+        on_host = device.type == "cpu"
+        return 2 * self.buffer + (self.networks + self.batch if on_host else 0) + MARGIN
+
+    def device(self) -> int:
+        """Bytes on an accelerator, when the run trains on one."""
+        return self.buffer + self.networks + self.batch + MARGIN
+
+
+def need(cfg: Config, obs_dim: int, act_dim: int, buffer: bool = True) -> Need:
+    net = cfg.network
+    params = mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm) + cfg.n_critics * (
+        mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm)
+    )
+    row = 2 * obs_dim + act_dim + 2  # obs, next_obs, action, reward, terminated
+    # Forward and backward activations of the actor and of every critic and its target.
+    activations = cfg.batch_size * sum(net.hidden) * (1 + 2 * cfg.n_critics) * 4
+    return Need(
+        buffer=cfg.buffer_size * row * FLOAT_BYTES if buffer else 0,
+        networks=params * PARAM_COPIES * FLOAT_BYTES,
+        batch=(activations + cfg.batch_size * row) * FLOAT_BYTES,
+    )
+
+
+def available_host() -> int | None:
+    """Main memory this process may still use: MemAvailable, capped by a cgroup limit."""
+    found = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                found.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        used = Path("/sys/fs/cgroup/memory.current").read_text().strip()
+        if limit != "max":
+            found.append(int(limit) - int(used))
+    except (OSError, ValueError):
+        pass
+    return min(found) if found else None
+
+
+def _gib(n: int) -> str:
+    return f"{n / GIB:.1f} GiB"
+
+
+def check_fits(
+    cfg: Config, obs_dim: int, act_dim: int, device: torch.device, buffer: bool = True
+) -> None:
+    """One UsageError, saying how much is needed and how much there is, when the run
+    would not fit in this machine's memory."""
+    n = need(cfg, obs_dim, act_dim, buffer)
+    parts = []
+    if buffer:
+        parts.append(
+            f"replay buffer of {cfg.buffer_size:,} transitions {_gib(n.buffer)}, "
+            "twice while a checkpoint is written"
+        )
+    parts.append(f"networks and optimizer {_gib(n.networks)}")
+    what = "; ".join(parts)
+    host = available_host()
+    if host is not None and n.host(device) > host:
+        raise UsageError(
+            f"this config needs about {_gib(n.host(device))} of memory ({what}); this "
+            f"machine has {_gib(host)} available (lower buffer_size or the network sizes)"
+        )
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        if n.device() > free:
+            raise UsageError(
+                f"this config needs about {_gib(n.device())} of GPU memory ({what}); "
+                f"{device} has {_gib(free)} free"
+            )

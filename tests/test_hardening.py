@@ -1,0 +1,443 @@
+"""Files from a stranger choose no code and are checked before anything on disk changes;
+sizes are refused before they are allocated; a run that ends stays ended; a full disk is
+one line. Each test is one way the issue's attacker or careless user got through."""
+
+import json
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+
+import pytest
+import torch
+from conftest import ROOT, run_cli
+from test_checkpoint import SETS, TRAIN, assert_same_run
+
+from td3lab import checkpoint as ckpt
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    r = run_cli(*TRAIN, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def copy_run(reference, dest):
+    """A copy of the finished reference that says it is still running: what a kill leaves."""
+    shutil.copytree(reference, dest)
+    status = json.loads((dest / "run.json").read_text())
+    status["status"] = "running"
+    (dest / "run.json").write_text(json.dumps(status))
+    return dest
+
+
+def snapshot(folder):
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }
+
+
+def one_line_error(r, code=2):
+    assert r.returncode == code, (r.returncode, r.stderr)
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    return r.stderr
+
+
+def rewrite(path, state=None, tensors=None, config=None, dest=None):
+    """Rewrite a checkpoint as a careful attacker would: edited, with a valid hash."""
+    loaded = ckpt.read(path)
+    metadata = dict(loaded.metadata)
+    del metadata[ckpt.HASH_KEY]
+    if state:
+        values = json.loads(metadata["state"])
+        state(values)
+        metadata["state"] = json.dumps(values)
+    if config:
+        values = json.loads(metadata["config"])
+        config(values)
+        metadata["config"] = json.dumps(values)
+    t = dict(loaded.tensors)
+    if tensors:
+        tensors(t)
+    ckpt.write(dest or path, t, metadata)
+
+
+# ------------------------------------------------------------------ 1: no code from a file
+
+EVIL_MODULE = """
+import pathlib
+pathlib.Path({marker!r}).touch()
+import gymnasium
+gymnasium.register(
+    "EvilPendulum-v1",
+    entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv",
+    max_episode_steps=200,
+)
+"""
+
+
+def test_a_file_naming_a_module_imports_nothing(tmp_path, reference):
+    marker = tmp_path / "imported"
+    (tmp_path / "evilmod.py").write_text(EVIL_MODULE.format(marker=str(marker)))
+    evil_id = "evilmod:EvilPendulum-v1"
+
+    def env(cfg):
+        cfg["env_id"] = evil_id
+
+    crafted = tmp_path / "crafted.safetensors"
+    rewrite(reference / ckpt.BEST_FILE, config=env, dest=crafted)
+    for command in (
+        ["eval", str(crafted), "--episodes", "1"],
+        ["record", str(crafted), "--out", str(tmp_path / "a.gif"), "--max-frames", "2"],
+        ["export", str(crafted), "--out", str(tmp_path / "p.safetensors")],
+    ):
+        # The current folder is on the path of `python -m td3lab`: evilmod is importable.
+        err = one_line_error(run_cli(*command, cwd=tmp_path))
+        assert "imports the module 'evilmod'" in err
+    run = copy_run(reference, tmp_path / "run")
+    config = json.loads((run / "config.json").read_text())
+    env(config)
+    (run / "config.json").write_text(json.dumps(config))
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run), cwd=tmp_path))
+    assert "evilmod" in err
+    assert snapshot(run) == before
+    r = run_cli("report", str(run), "--out", str(tmp_path / "report"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert not marker.exists(), "a file made td3lab import a module"
+
+    # The same id is the user's own choice when they pass it themselves, and only the same.
+    err = one_line_error(run_cli("eval", str(crafted), "--env", "Pendulum-v1", cwd=tmp_path))
+    assert "was trained on" in err and not marker.exists()
+    r = run_cli("eval", str(crafted), "--env", evil_id, "--episodes", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert marker.exists()
+
+
+# ------------------------------------------------------------------ 2: rewritten state
+
+STATE_EDITS = {
+    "csv_rows zero": lambda s: s["csv_rows"].update(episodes=0),
+    "csv_rows negative": lambda s: s["csv_rows"].update(episodes=-5, evals=-1, train=-1),
+    "step negative": lambda s: s.update(step=-5),
+    "step huge": lambda s: s.update(step=10**9),
+    "step a string": lambda s: s.update(step="x"),
+    "buffer_pos huge": lambda s: s.update(buffer_pos=10**9),
+    "updates off by one": lambda s: s.update(updates=s["updates"] - 1),
+    "evaluations": lambda s: s.update(evaluations=s["evaluations"] + 1),
+    "best_eval NaN": lambda s: s.update(best_eval=[float("nan"), s["best_eval"][1]]),
+    "numpy rng": lambda s: s["numpy_rng"].update(bit_generator="MT19937"),
+    "learning rate": lambda s: s["optimizer_groups"]["actor"][0].update(lr=5.0),
+    "extra key": lambda s: s.update(evil=1),
+}
+
+
+@pytest.mark.parametrize("edit", STATE_EDITS, ids=list(STATE_EDITS))
+def test_rewritten_state_is_refused_before_any_file_changes(tmp_path, reference, edit):
+    run = copy_run(reference, tmp_path / "run")
+    rewrite(ckpt.list_checkpoints(run)[-1], state=STATE_EDITS[edit])
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "step-000002000.safetensors" in err
+    assert snapshot(run) == before
+
+
+def test_csv_rows_beyond_the_files_are_refused_before_truncating_any(tmp_path, reference):
+    run = copy_run(reference, tmp_path / "run")
+    # Keep only the first checkpoint, then cut train.csv short: the last CSV checked.
+    for path in ckpt.list_checkpoints(run)[1:]:
+        path.unlink()
+    lines = (run / "train.csv").read_bytes().splitlines(keepends=True)
+    (run / "train.csv").write_bytes(b"".join(lines[:2]))
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "train.csv has 1 rows" in err
+    assert snapshot(run) == before  # episodes.csv and evals.csv were not truncated either
+
+
+# ------------------------------------------------------------------ 3: damaged tensors
+
+
+def tensor_offset(path, name):
+    """Where the bytes of tensor `name` start in a safetensors file."""
+    with open(path, "rb") as f:
+        (size,) = struct.unpack("<Q", f.read(8))
+        header = json.loads(f.read(size))
+    return 8 + size + header[name]["data_offsets"][0]
+
+
+def test_flipped_bytes_fall_back_to_the_previous_checkpoint(tmp_path, reference):
+    run = copy_run(reference, tmp_path / "run")
+    latest = ckpt.list_checkpoints(run)[-1]
+    data = bytearray(latest.read_bytes())
+    at = tensor_offset(latest, "net.actor_target.net.weights.0")
+    data[at : at + 64] = b"\xff" * 64  # NaN floats in the target actor
+    latest.write_bytes(bytes(data))
+
+    err = one_line_error(run_cli("eval", str(run), "--checkpoint", "last", "--episodes", "1"))
+    assert "damaged" in err
+    r = run_cli("train", "--resume", str(run))
+    assert r.returncode == 0, r.stderr
+    assert "damaged" in r.stderr and "resuming from step 1980" in r.stderr, r.stderr
+    assert (latest.parent / (latest.name + ".damaged")).read_bytes() == bytes(data)  # kept
+    assert json.loads((run / "run.json").read_text())["status"] == "finished"
+    assert_same_run(reference, run)  # the last 20 steps trained again, exactly
+
+
+def test_a_damaged_only_checkpoint_is_refused_by_name(tmp_path, reference):
+    run = copy_run(reference, tmp_path / "run")
+    *older, latest = ckpt.list_checkpoints(run)
+    for path in older:
+        path.unlink()
+    latest.write_bytes(latest.read_bytes()[:-1000])  # cut short
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert str(latest) in err and "no earlier checkpoint is intact" in err
+    assert snapshot(run) == before
+
+
+def test_non_finite_tensors_with_a_valid_hash_are_refused(tmp_path, reference):
+    def nan_actor(t):
+        t["net.actor.net.weights.0"] = torch.full_like(t["net.actor.net.weights.0"], float("nan"))
+
+    run = copy_run(reference, tmp_path / "run")
+    rewrite(ckpt.list_checkpoints(run)[-1], tensors=nan_actor)
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "NaN" in err
+    assert snapshot(run) == before
+    crafted = tmp_path / "best.safetensors"
+    rewrite(reference / ckpt.BEST_FILE, tensors=nan_actor, dest=crafted)
+    assert "NaN" in one_line_error(run_cli("eval", str(crafted), "--episodes", "1"))
+
+
+def test_a_file_of_the_earlier_format_is_refused_with_its_name(tmp_path, reference):
+    loaded = ckpt.read(reference / ckpt.BEST_FILE)
+    old = tmp_path / "old.safetensors"
+    ckpt.write(old, dict(loaded.tensors), {**loaded.metadata, "format": "td3lab-policy-1"})
+    err = one_line_error(run_cli("eval", str(old), "--episodes", "1"))
+    assert "earlier td3lab" in err and "td3lab-policy-1" in err
+
+
+# ------------------------------------------------------------------ 4: a run that ends
+
+KILL_AFTER_FINAL = """
+import os, signal, sys
+import td3lab.logging as lg
+real = os.replace
+def replace(src, dst):
+    real(src, dst)
+    if str(dst).endswith("step-000002000.safetensors"):
+        os.kill(os.getpid(), signal.SIGKILL)  # the final checkpoint is in, run.json is not
+lg.os.replace = replace
+from td3lab.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_kill_after_the_final_checkpoint_is_completed_by_compare(tmp_path, reference):
+    out = tmp_path / "cmp"
+    run = out / "td3__seed5"
+    r = subprocess.run(
+        [sys.executable, "-c", KILL_AFTER_FINAL, *TRAIN, "--out", str(run), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    assert json.loads((run / "run.json").read_text())["status"] == "running"
+    assert len(ckpt.list_checkpoints(run)) == 4  # keep_checkpoints 3, killed before pruning
+    compare = ["compare", "--algos", "td3", "--seeds", "5", "--env", "Pendulum-v1"]
+    compare += ["--total-steps", "2000", "--out", str(out)]
+    compare += [a for s in SETS for a in ("--set", s)]
+    r = run_cli(*compare)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "1 trained" in r.stdout and "0 failed" in r.stdout, r.stdout
+    status = json.loads((run / "run.json").read_text())
+    assert status["status"] == "finished" and status["steps_done"] == 2000
+    assert len(ckpt.list_checkpoints(run)) == 3
+    assert_same_run(reference, run)
+    r = run_cli(*compare)
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stdout
+
+
+# ------------------------------------------------------------------ 5: limits first
+
+MEASURED = """
+import resource, sys
+from td3lab.cli import main
+code = main(sys.argv[1:])
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+sys.exit(code)
+"""
+
+
+def measured_train(tmp_path, *args):
+    """`td3lab train` in a process that prints its own peak resident memory."""
+    r = subprocess.run(
+        [sys.executable, "-c", MEASURED, "train", *args, "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    return r, int(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize(
+    "sets, says",
+    [
+        (["buffer_size=1000000000000"], "buffer_size must be at most"),
+        (["n_critics=1000000000"], "n_critics must be at most"),
+        (["network.hidden=[10000000,10000000]"], "network.hidden sizes must be at most"),
+        # Within every bound, but far more than any machine this runs on has.
+        (["buffer_size=1000000000"], "this config needs about"),
+        (["network.hidden=[60000,60000]", "n_critics=100"], "this config needs about"),
+    ],
+)
+def test_sizes_are_refused_before_allocation(tmp_path, sets, says):
+    args = ["--algo", "td3", "--env", "BipedalWalker-v3", "--no-progress"]
+    r, peak = measured_train(tmp_path, *args, *(a for s in sets for a in ("--set", s)))
+    assert says in one_line_error(r)
+    assert peak < 1.5 * 2**30, f"peak resident memory {peak / 2**30:.1f} GiB"
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_huge_buffer_in_a_config_file_is_refused_too(tmp_path):
+    config = tmp_path / "big.toml"
+    config.write_text('algo = "td3"\nenv_id = "BipedalWalker-v3"\nbuffer_size = 1000000000\n')
+    r, peak = measured_train(tmp_path, "--config", str(config), "--no-progress")
+    err = one_line_error(r)
+    assert "needs about" in err and "GiB available" in err
+    assert peak < 1.5 * 2**30
+
+
+# ------------------------------------------------------------------ 7: values in range
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        *(
+            ["--set", f"{name}=inf"]
+            for name in (
+                "actor_lr",
+                "target_policy_noise",
+                "target_noise_clip",
+                "exploration_noise",
+                "exploration_noise_final",
+                "network.leaky_relu_slope",
+            )
+        ),
+        ["--set", "critic_lr=nan"],
+        ["--seed", str(2**63)],
+        ["--seed", str(2**64)],
+        ["--total-steps", str(10**20)],
+        ["--config", "."],
+    ],
+    ids=lambda a: " ".join(a),
+)
+def test_impossible_values_are_one_line(tmp_path, args):
+    out = tmp_path / "run"
+    r = run_cli("train", "--algo", "td3", "--env", "Pendulum-v1", *args, "--out", str(out))
+    one_line_error(r)
+    assert not out.exists()
+
+
+def test_a_folder_where_a_file_is_expected_is_one_line(tmp_path, reference):
+    err = one_line_error(run_cli("eval", str(reference), "--checkpoint", str(tmp_path)))
+    assert "is a folder" in err
+    for command in ("record", "export"):
+        out = tmp_path / ("x.gif" if command == "record" else "x.safetensors")
+        out.mkdir()
+        assert "is a folder" in one_line_error(run_cli(command, str(reference), "--out", str(out)))
+
+
+# ------------------------------------------------------------------ 6: a full disk
+
+FULL_DISK = """
+import errno, sys
+where = sys.argv.pop(1)
+ENOSPC = OSError(errno.ENOSPC, "No space left on device")
+if where == "checkpoint":
+    import td3lab.checkpoint as ck
+    real = ck.save_file
+    def save_file(tensors, path, metadata):
+        if "step-000000990" in path:  # what safetensors raises on a full disk
+            raise Exception("Error while serializing: I/O error: No space left (os error 28)")
+        real(tensors, path, metadata)
+    ck.save_file = save_file
+elif where == "csv":
+    import td3lab.logging as lg
+    real = lg.CsvLog._write_line
+    def write_line(self, values):
+        if self.path.name == "episodes.csv" and self.rows == 6:  # step 1400's episode
+            raise ENOSPC
+        real(self, values)
+    lg.CsvLog._write_line = write_line
+else:  # TensorBoard's writer thread
+    from tensorboard.summary.writer import record_writer
+    real = record_writer.RecordWriter.write
+    count = [0]
+    def write(self, data):
+        count[0] += 1
+        if count[0] > 150:
+            raise ENOSPC
+        real(self, data)
+    record_writer.RecordWriter.write = write
+from td3lab.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("where", ["checkpoint", "csv", "tensorboard"])
+def test_a_full_disk_is_one_line_and_the_run_resumes_exactly(tmp_path, reference, where):
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-c", FULL_DISK, where, *TRAIN, "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    start, err = r.stderr.strip().splitlines()  # "training ... into DIR", then the error
+    assert start.startswith("td3lab: training") and err.startswith("td3lab: error: ")
+    assert "no space left on device writing" in err
+    assert "the last checkpoint at step" in err and "is intact" in err
+    if where == "checkpoint":
+        assert "step-000000990.safetensors; the last checkpoint at step 660 is intact" in err
+    status = json.loads((out / "run.json").read_text())
+    assert status["status"] == "failed" and status["reason"] in err
+    r = run_cli("train", "--resume", str(out))  # space made: the same command carries on
+    assert r.returncode == 0, r.stderr
+    assert_same_run(reference, out)
+
+
+def test_every_status_of_run_json_is_documented():
+    import re
+
+    written = set(
+        re.findall(r'write_status\("(\w+)"', (ROOT / "src/td3lab/trainer.py").read_text())
+    )
+    assert {"running", "finished", "interrupted", "failed"} <= written
+    doc = (ROOT / "docs" / "run-folder.md").read_text()
+    for status in written:
+        assert f"`{status}`" in doc, status
+
+
+def test_checkpoint_hash_covers_tensors_and_metadata(tmp_path, reference):
+    loaded = ckpt.read(reference / ckpt.BEST_FILE)
+    digest = loaded.metadata[ckpt.HASH_KEY]
+    assert ckpt.content_hash(loaded.tensors, loaded.metadata) == digest
+    info = {**loaded.metadata, "info": json.dumps({"step": 1, "return_mean": 1e9})}
+    assert ckpt.content_hash(loaded.tensors, info) != digest
+    t = dict(loaded.tensors)
+    key = next(iter(t))
+    t[key] = t[key].clone()
+    t[key].view(-1)[0] += 1
+    assert ckpt.content_hash(t, loaded.metadata) != digest
