@@ -228,10 +228,11 @@ def test_report_files_and_rendered_table(synthetic: Path, tmp_path: Path) -> Non
     row = next(line for line in md.splitlines() if line.startswith("| td3-3c | 3 |"))
     assert f"| {reward:.0f} | {stability} |" in row
     assert "3/3" in md and "0/2" in md  # seeds reaching the threshold
-    # rliable-style section: IQM of three seeds is their mean; td3-3c always beats ddpg.
+    # rliable-style section: IQM of three seeds is their mean; td3-3c always beats ddpg,
+    # but against ddpg's 2 seeds a bootstrap interval would only say [1.00, 1.00].
     assert "Probability of improvement" in md
     p_row = next(line for line in md.splitlines() if line.startswith("| td3-3c | 1.00"))
-    assert "1.00 [1.00, 1.00]" in p_row
+    assert "1.00 (2 seeds, too few for a CI)" in p_row
     for png in out.glob("*.png"):
         assert f"]({png.name})" in md
 

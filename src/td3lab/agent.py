@@ -73,6 +73,7 @@ class TD3Agent:
         self.generator.manual_seed(cfg.seed + 1)
         self.updates = 0
         self.actor_updates = 0
+        self.has_critics = True  # False for an exported actor alone (no trained critics)
         self.stats = UpdateStats(device)
         # Acting on a CPU goes through NumPy views of the actor (see `policy`).
         self._numpy_policy = NumpyPolicy(self.actor) if torch.device(device).type == "cpu" else None

@@ -13,7 +13,6 @@ a file that is wrong by construction (docs/checkpoints.md).
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import os
@@ -33,8 +32,9 @@ from td3lab.logging import atomic_path
 
 FORMAT = "td3lab-checkpoint-2"
 POLICY_FORMAT = "td3lab-policy-2"
+EXPORT_FORMAT = "td3lab-exported-actor-2"
 # Formats of earlier td3lab versions: refused with a line that says so, never misread.
-OLD_FORMATS = ("td3lab-checkpoint-1", "td3lab-policy-1")
+OLD_FORMATS = ("td3lab-checkpoint-1", "td3lab-policy-1", "td3lab-exported-actor-1")
 HASH_KEY = "sha256"
 CHECKPOINT_DIR = "checkpoints"
 BEST_FILE = "best.safetensors"
@@ -91,9 +91,13 @@ def write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, Any]
     with atomic_path(path) as tmp:
         try:
             save_file(tensors, str(tmp), meta)
-        except Exception as e:  # noqa: BLE001 - safetensors reports OS errors as its own type
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        except Exception as e:  # safetensors reports OS errors as its own type, "os error N"
             code = re.search(r"os error (\d+)", str(e))
-            number = int(code.group(1)) if code else errno.EIO
+            if code is None:
+                raise
+            number = int(code.group(1))
             raise OSError(number, os.strerror(number), str(path)) from None
 
 
@@ -106,7 +110,7 @@ class Loaded:
     def json(self, key: str) -> Any:
         try:
             return json.loads(self.metadata[key])
-        except (KeyError, json.JSONDecodeError):
+        except (KeyError, ValueError, RecursionError):
             raise UsageError(f"{self.path} is not a td3lab file (no valid '{key}')") from None
 
     def config(self) -> Config:
@@ -126,7 +130,7 @@ def _header_format(path: Path) -> str | None:
                 return None
             header = json.loads(f.read(size))
         return header.get("__metadata__", {}).get("format")
-    except (OSError, struct.error, ValueError, AttributeError, UnicodeDecodeError):
+    except (OSError, struct.error, ValueError, AttributeError, RecursionError):
         return None
 
 
@@ -246,6 +250,8 @@ def load_agent(
     from td3lab.envs import env_id_from_file, make_env
     from td3lab.memory import check_fits
 
+    if _header_format(Path(path)) in (EXPORT_FORMAT, "td3lab-exported-actor-1"):
+        return load_exported(Path(path), device, env_id)
     loaded = read(path)
     cfg = loaded.config()
     env_id_from_file(cfg.env_id, path, env_id)
@@ -257,6 +263,56 @@ def load_agent(
     agent = TD3Agent(cfg, obs_dim, act_dim, device)
     load_networks(agent, loaded, ("actor", "critics"))
     check_finite(loaded.tensors, path, prefix="net.")
+    return cfg, agent, loaded
+
+
+def load_exported(
+    path: Path, device: torch.device | None = None, env_id: str | None = None
+) -> tuple[Config, Any, Loaded]:
+    """An agent acting with an exported actor (`export_policy`: the actor's tensors and
+    the JSON spec beside them). It has no trained critics: `agent.has_critics` is False."""
+    from td3lab.agent import TD3Agent
+    from td3lab.envs import env_id_from_file, make_env
+
+    loaded = read(path, formats=(EXPORT_FORMAT,))
+    spec_path = path.with_suffix(".json")
+    try:
+        spec = json.loads(spec_path.read_text())
+    except (OSError, ValueError):
+        raise UsageError(f"{path} is an exported policy without its spec {spec_path}") from None
+    if not isinstance(spec, dict) or spec.get("format") != EXPORT_FORMAT:
+        raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy")
+    try:
+        network = {k: spec[k] for k in ("hidden", "activation", "batch_norm")}
+        if spec["activation"] == "leaky_relu":
+            network["leaky_relu_slope"] = spec["leaky_relu_slope"]
+        values = {"env_id": spec["env_id"], "network": network, "n_critics": 1}
+    except (KeyError, TypeError):
+        raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy") from None
+    cfg = from_dict({**values, "compile": False, "precision": "fp32"})
+    env_id_from_file(cfg.env_id, spec_path, env_id)
+    env = make_env(cfg.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    agent = TD3Agent(cfg, obs_dim, act_dim, device or torch.device("cpu"))
+    state = agent.actor.state_dict()
+    t = loaded.tensors
+    try:
+        for key in state:
+            _, kind, rest = key.split(".", 2)  # net.weights.0, net.norms.0.running_mean
+            if kind == "weights":
+                state[key] = t[f"{rest}.weight"].T.unsqueeze(0)
+            elif kind == "biases":
+                state[key] = t[f"{rest}.bias"].view(1, 1, -1)
+            elif not rest.endswith("num_batches_tracked"):
+                i, field = rest.split(".")
+                name = {"weight": "bn_weight", "bias": "bn_bias"}.get(field, field)
+                state[key] = t[f"{i}.{name}"]
+    except KeyError as e:
+        raise UsageError(f"{path} lacks the tensor {e} its spec needs") from None
+    load_module(agent.actor, state, "actor", path)
+    check_finite(t, path)
+    agent.has_critics = False
     return cfg, agent, loaded
 
 
@@ -299,7 +355,7 @@ def export_policy(
             tensors[f"{i}.running_mean"] = bn.running_mean
             tensors[f"{i}.running_var"] = bn.running_var
     spec = {
-        "format": "td3lab-exported-actor-1",
+        "format": EXPORT_FORMAT,
         "env_id": cfg.env_id,
         "hidden": cfg.network.hidden,
         "activation": cfg.network.activation,
@@ -312,7 +368,8 @@ def export_policy(
         "action_high": action_high,
     }
     out = Path(out)
-    write(out, tensors, {"format": "td3lab-exported-actor-1"})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write(out, tensors, {"format": EXPORT_FORMAT})
     from td3lab.config import write_json
 
     write_json(out.with_suffix(".json"), spec)

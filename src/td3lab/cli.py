@@ -6,6 +6,7 @@ import argparse
 import shutil
 import sys
 from pathlib import Path
+from typing import Any
 
 from td3lab import allocator, compare, report
 from td3lab.errors import RunFailed, UsageError
@@ -19,17 +20,44 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{command}: {message}" if command else message)
 
 
-def _add_train(sub: argparse._SubParsersAction) -> None:
+def _width() -> int:
+    return max(60, min(shutil.get_terminal_size().columns, 120) - 2)
+
+
+def _wrap(text: str) -> str:
+    import textwrap
+
+    return textwrap.fill(text, width=_width())
+
+
+def _field_lines() -> str:
+    """The --set reference, each help wrapped to the terminal beside its field's name."""
+    import textwrap
+
     from td3lab.config import field_help
 
-    fields = "\n".join(
-        f"  {name:26s} {help} (default {default!r})" for name, help, default in field_help()
-    )
+    width = _width()
+    lines = []
+    for name, text, default in field_help():
+        wrapped = textwrap.wrap(
+            f"{text} (default {default!r})",
+            width=width,
+            initial_indent=f"  {name:26s} ",
+            subsequent_indent=" " * 29,
+        )
+        lines += wrapped
+    return "\n".join(lines)
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    fields = _field_lines()
     p = sub.add_parser(
         "train",
         help="train one agent into a run folder",
-        description="Train one agent. Config: defaults < --algo preset < --config file "
-        "< --env/--seed/--total-steps < --set FIELD=VALUE.",
+        description=_wrap(
+            "Train one agent. Config: defaults < --algo preset < --config file "
+            "< --env/--seed/--total-steps < --set FIELD=VALUE."
+        ),
         epilog="config fields for --set:\n" + fields,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -65,7 +93,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     import torch
 
-    from td3lab.config import resolve
+    from td3lab.config import resolve, warnings_for
     from td3lab.trainer import Interrupted, Trainer, lock_run_folder
 
     if args.threads is not None:
@@ -110,6 +138,8 @@ def _train(args: argparse.Namespace) -> int:
             )
         # Everything that can be refused (the environment too) is checked before the folder exists.
         trainer = Trainer(cfg, out, progress=not args.no_progress)
+        for warning in warnings_for(cfg):
+            print(f"td3lab: warning: {warning}", file=sys.stderr)
         if args.force and out.exists():
             lock_run_folder(out).close()  # refuses to delete a folder that is training
             shutil.rmtree(out)
@@ -129,7 +159,28 @@ def _train(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 128 + e.signum
+    _summary(trainer)
     return 0
+
+
+def _summary(trainer: Any) -> None:
+    """What a finished run gave and where to look next."""
+    from td3lab.report.format import duration
+
+    out, wall = trainer.out, trainer.wall_time()
+    best = trainer.best_eval
+    lines = [f"td3lab: finished {trainer.step:,} steps in {duration(wall)} into {out}"]
+    if trainer.last_eval is not None and best is not None:
+        lines.append(
+            f"  evaluation return: final {trainer.last_eval:.1f}, best {best[0]:.1f} "
+            f"at step {best[1]:,}"
+        )
+    lines += [
+        f"  files: {out}/episodes.csv, evals.csv, train.csv, best.safetensors, checkpoints/",
+        f"  next: td3lab eval {out} --episodes 100 | td3lab record {out} --out walker.mp4 "
+        f"| td3lab report {out}",
+    ]
+    print("\n".join(lines), file=sys.stderr)
 
 
 def _add_presets(sub: argparse._SubParsersAction) -> None:
@@ -212,8 +263,12 @@ def _policy_file(args: argparse.Namespace) -> Path:
 
     if args.run.is_file():
         return args.run
+    if not args.run.exists():
+        raise UsageError(f"{args.run} does not exist")
     if not args.run.is_dir():
         raise UsageError(f"{args.run} is neither a run folder nor a checkpoint file")
+    if not (args.run / "config.json").is_file():
+        raise UsageError(f"{args.run} is not a td3lab run folder (no config.json)")
     return resolve_checkpoint(args.run, args.checkpoint)
 
 
@@ -299,8 +354,11 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import td3lab
+
     parser = _Parser(prog="td3lab", description="DDPG and TD3-family agents for continuous control")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser.add_argument("--version", action="version", version=f"td3lab {td3lab.__version__}")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     _add_presets(sub)
     _add_train(sub)
     _add_policy_commands(sub)
@@ -313,12 +371,20 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:  # run as a program, not called from Python: jemalloc, if found
         allocator.reexec_with_jemalloc(sys.argv[1:])
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if args.command is None:  # bare `td3lab`: what it can do
+            parser.print_help()
+            return 0
         return args.func(args)
     except UsageError as e:
         message = str(e).splitlines()[0] if str(e) else "invalid input"
         print(f"td3lab: error: {message}", file=sys.stderr)
         return 2
+    except OSError as e:  # the machine's, not the user's input: a full disk, a permission
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"td3lab: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

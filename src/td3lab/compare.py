@@ -11,6 +11,7 @@ skips finished runs and resumes unfinished ones with `td3lab train --resume`.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import signal
@@ -29,6 +30,7 @@ from td3lab.report.format import duration
 TRAIN_COMMAND = [sys.executable, "-m", "td3lab", "train"]
 POLL_S = 0.2
 INTERRUPT_GRACE_S = 30.0
+DEFAULT_PROGRESS_S = 60.0
 
 
 @dataclass
@@ -158,6 +160,8 @@ def plan(args: argparse.Namespace) -> list[Planned]:
     seeds = parse_seeds(args.seeds)
     grid = parse_grid(args.grid, args.sets)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; name a folder for the run folders")
     planned, names = [], set()
     for algo in algos:
         for combo in _crossed(grid):
@@ -179,6 +183,17 @@ def plan(args: argparse.Namespace) -> list[Planned]:
     for p in planned:
         p.state = _folder_state(p)
     return planned
+
+
+def config_warnings(runs: list[Planned]) -> list[str]:
+    """Each config warning (`config.warnings_for`) once, with how many runs it concerns."""
+    from td3lab.config import from_dict, warnings_for
+
+    found: dict[str, int] = {}
+    for p in runs:
+        for w in warnings_for(from_dict(p.config)):
+            found[w] = found.get(w, 0) + 1
+    return [f"{w} ({n} of {len(runs)} runs)" for w, n in found.items()]
 
 
 def _json(value: Any) -> Any:
@@ -235,6 +250,52 @@ def _status(folder: Path) -> dict[str, Any]:
     except (OSError, json.JSONDecodeError, UnicodeDecodeError):
         return {}
     return status if isinstance(status, dict) else {}
+
+
+def last_row(path: Path) -> dict[str, str] | None:
+    """The last complete row of a CSV, read from its end (the file may be growing)."""
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().decode(errors="replace")
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 8192))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return None
+    lines = tail.split("\n")[:-1]  # the part after the last newline is not a row yet
+    if not lines or (len(lines) == 1 and size <= len(header)):
+        return None
+    names = next(csv.reader([header]), [])
+    values = next(csv.reader([lines[-1]]), [])
+    if len(values) != len(names) or values == names:
+        return None
+    return dict(zip(names, values, strict=True))
+
+
+def number(value: Any) -> float | None:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def read_progress(folder: Path) -> dict[str, Any]:
+    """Steps done, and the last evaluation, from what the training has written so far."""
+    steps = 0
+    for name in ("episodes.csv", "train.csv"):
+        row = last_row(folder / name)
+        if row and number(row.get("step")) is not None:
+            steps = max(steps, int(number(row["step"]) or 0))
+    status = _status(folder)
+    if isinstance(status.get("steps_done"), int):
+        steps = max(steps, status["steps_done"])
+    row = last_row(folder / "evals.csv")
+    return {
+        "steps": steps,
+        "eval": number(row.get("return_mean")) if row else None,
+        "eval_step": int(number(row.get("step")) or 0) if row else None,
+    }
 
 
 def train_args(
@@ -320,6 +381,114 @@ def _threads(args: argparse.Namespace, cores: int, workers: int) -> int:
     return args.threads
 
 
+class JobProgress:
+    """What a long comparison shows while it runs: for each running run its steps, steps/s,
+    last evaluation and ETA, and for the whole job the steps done, the rate and the ETA.
+    A bar on a terminal; otherwise (a log, `make train > job.log`) one block of lines
+    every `every` seconds. Rates are measured from what each run has written so far."""
+
+    def __init__(self, runs: list[Planned], every: float, workers: int) -> None:
+        self.every = every
+        self.workers = workers
+        self.todo = [p for p in runs if p.state != "finished"]
+        self.start = {p.folder: read_progress(p.folder)["steps"] for p in self.todo}
+        self.total = sum(_total(p) - self.start[p.folder] for p in self.todo)
+        # (time, steps) of each run when first seen and when first seen to have moved on
+        self.seen: dict[Path, tuple[float, int]] = {}
+        self.moving: dict[Path, tuple[float, int]] = {}
+        self.job_first: tuple[float, int] | None = None  # (time, steps) of the job's first step
+        self.last = time.monotonic()
+        self.projected = False
+        self.bar = None
+        if every > 0 and sys.stdout.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, unit="step", dynamic_ncols=True, smoothing=0.1)
+
+    def _run(self, p: Planned, now: float) -> dict[str, Any]:
+        """A run's progress; its rate from the first step it was seen to take (so that the
+        start of a process, its imports and compiling, do not count as training)."""
+        progress = read_progress(p.folder)
+        first = self.seen.setdefault(p.folder, (now, progress["steps"]))
+        if progress["steps"] != first[1] and p.folder not in self.moving:
+            self.moving[p.folder] = (now, progress["steps"])
+        since, base = self.moving.get(p.folder, (now, progress["steps"]))
+        done = progress["steps"] - base
+        progress["steps_per_s"] = done / (now - since) if done > 0 and now > since else None
+        return progress
+
+    def tick(self, running: list[Planned]) -> None:
+        """Called from the loop; draws when the interval has passed (a bar: every second).
+        The job's rate is over the whole job so far, starts and evaluations included."""
+        now = time.monotonic()
+        interval = 1.0 if self.bar is not None else self.every
+        if not self.every or now - self.last < interval:
+            return
+        self.last = now
+        states = {p.folder: self._run(p, now) for p in running}
+        done = sum(
+            max(0, read_progress(p.folder)["steps"] - self.start[p.folder]) for p in self.todo
+        )
+        if done and self.job_first is None:
+            self.job_first = (now, done)
+        rate = None
+        if self.job_first is not None and now > self.job_first[0] and done > self.job_first[1]:
+            rate = (done - self.job_first[1]) / (now - self.job_first[0])
+        measured = now - self.job_first[0] if self.job_first else 0.0
+        if rate and not self.projected and measured >= min(30.0, 2 * self.every):
+            self.projected = True
+            self._say(
+                f"td3lab compare: projected total {duration(self.total / rate)} for "
+                f"{self.total:,} steps at the first measured {rate:,.0f} steps/s; ETA now "
+                f"{duration((self.total - done) / rate)}"
+            )
+        runs = [self._line(p, states[p.folder]) for p in running]
+        if self.bar is not None:
+            self.bar.n = min(done, self.total)
+            self.bar.set_postfix_str(" | ".join(runs), refresh=False)
+            self.bar.refresh()
+            return
+        print(job_line(done, self.total, rate), flush=True)
+        for line in runs:
+            print(f"  {line}", flush=True)
+
+    @staticmethod
+    def _line(p: Planned, s: dict[str, Any]) -> str:
+        total, rate = _total(p), s["steps_per_s"]
+        line = f"{p.label}: {s['steps']:,}/{total:,} steps"
+        line += f", {rate:,.0f} steps/s" if rate else ", — steps/s"
+        if s["eval"] is not None:
+            line += f", last eval {s['eval']:.1f} at step {s['eval_step']:,}"
+        else:
+            line += ", no evaluation yet"
+        eta = (total - s["steps"]) / rate if rate else None
+        return f"{line}, ETA {duration(eta)}"
+
+    def _say(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.write(text)
+        else:
+            print(text, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def job_line(done: int, total: int, rate: float | None) -> str:
+    """`progress: 12,000/3,000,000 steps (0.4%), 395 steps/s, ETA 2 h 06 min`."""
+    share = f"{100 * done / total:.1f}%" if total else "—"
+    line = f"progress: {done:,}/{total:,} steps ({share})"
+    line += f", {rate:,.0f} steps/s" if rate else ", — steps/s"
+    eta = (total - done) / rate if rate else None
+    return f"{line}, ETA {duration(eta)}"
+
+
+def _total(p: Planned) -> int:
+    total = p.config.get("total_steps", 0)
+    return total if isinstance(total, int) else 0
+
+
 class Tally:
     """What became of each run: one line as each ends, then the summary and exit status."""
 
@@ -390,7 +559,6 @@ RAY_ONLY = {
     "max_concurrent": "--max-concurrent",
     "max_retries": "--max-retries",
     "transfer": "--transfer",
-    "progress_every": "--progress-every",
 }
 
 
@@ -443,6 +611,8 @@ def _run_local(args: argparse.Namespace) -> int:
         + (plan_text if todo else "nothing to run"),
         flush=True,
     )
+    for warning in config_warnings(runs):
+        print(f"td3lab compare: warning: {warning}", file=sys.stderr, flush=True)
     if args.dry_run:
         for p in runs:
             print(f"  {p.label}: {p.state} -> {p.folder}")
@@ -452,9 +622,13 @@ def _run_local(args: argparse.Namespace) -> int:
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     lock = _lock(out)  # held until this process exits
+    every = progress_every(args)
+    if todo:
+        print(f"  each run's log: {logs}/RUN.log; progress every {every:g} s", flush=True)
 
     tally = Tally(runs, out)
     tally.skip_finished(runs)
+    progress = JobProgress(runs, every, workers)
 
     pending = deque(todo)
     running: dict[subprocess.Popen, tuple[Planned, float, Path]] = {}
@@ -477,6 +651,7 @@ def _run_local(args: argparse.Namespace) -> int:
                     )
                 running[proc] = (p, time.monotonic(), log)
             time.sleep(POLL_S)
+            progress.tick([p for p, _, _ in running.values()])
             for proc in [q for q in running if q.poll() is not None]:
                 p, started, log = running.pop(proc)
                 elapsed = duration(time.monotonic() - started)
@@ -492,10 +667,19 @@ def _run_local(args: argparse.Namespace) -> int:
         )
         return 130
     finally:
+        progress.close()
         signal.signal(signal.SIGTERM, previous)
         if lock is not None:
             lock.close()
     return tally.summary()
+
+
+def progress_every(args: argparse.Namespace) -> float:
+    every = getattr(args, "progress_every", None)
+    every = DEFAULT_PROGRESS_S if every is None else every
+    if every < 0:
+        raise UsageError("--progress-every must be 0 or more")
+    return every
 
 
 def _lock(out: Path) -> Any:
@@ -602,11 +786,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "end), shared (every node sees --out at the same path), auto (default: shared where "
         "the node sees it)",
     )
-    ray.add_argument(
+    p.add_argument(
         "--progress-every",
         type=float,
         metavar="SECONDS",
-        help="a progress line per running run this often (default 60; 0: none)",
+        help="progress of the job and of each running run this often, when not on a terminal "
+        "(default 60; a terminal gets a bar; 0: none)",
     )
     p.add_argument("--dry-run", action="store_true", help="print the plan and start nothing")
     p.set_defaults(func=run_compare)

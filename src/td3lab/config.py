@@ -8,6 +8,7 @@ root) so that a user can copy one and edit it.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
 import re
@@ -157,7 +158,10 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise UsageError(f"'{name}' must be a number, got {value!r}")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise UsageError(f"'{name}' is too large a number") from None
     if tp is str:
         if not isinstance(value, str):
             raise UsageError(f"'{name}' must be a string, got {value!r}")
@@ -170,7 +174,9 @@ def _build(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
     known = {f.name for f in dataclasses.fields(cls)}
     for key in values:
         if key not in known:
-            raise UsageError(f"unknown config key '{prefix}{key}'")
+            near = difflib.get_close_matches(str(key), sorted(known), n=1)
+            hint = f"; did you mean '{prefix}{near[0]}'?" if near else ""
+            raise UsageError(f"unknown config key '{prefix}{key}'{hint}")
     kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}") for k, v in values.items()}
     return cls(**kwargs)
 
@@ -331,6 +337,22 @@ def validate(cfg: Config) -> None:
     for ok, message in checks:
         if not ok:
             raise UsageError(message)
+
+
+def warnings_for(cfg: Config) -> list[str]:
+    """Valid configs that will not give what a user most likely wants: one line each."""
+    out = []
+    if cfg.eval_episodes > 0 and cfg.eval_every >= cfg.total_steps:
+        out.append(
+            f"eval_every ({cfg.eval_every:,}) >= total_steps ({cfg.total_steps:,}): one "
+            "evaluation, at the end, so the report's evaluation curves are single points"
+        )
+    if cfg.learning_starts >= cfg.total_steps:
+        out.append(
+            f"learning_starts ({cfg.learning_starts:,}) >= total_steps ({cfg.total_steps:,}): "
+            "every action is random and the agent never learns"
+        )
+    return out
 
 
 def exploration_sigma(cfg: Config, step: int) -> float:

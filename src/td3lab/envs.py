@@ -23,6 +23,8 @@ def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
         raise UsageError(f"unknown environment '{env_id}': {e}") from None
     except (ImportError, ModuleNotFoundError) as e:
         raise UsageError(f"environment '{env_id}' needs a missing package: {e}") from None
+    except ValueError:  # Gymnasium splits `module:name` once and no more
+        raise UsageError(f"'{env_id}' is not a Gymnasium environment id") from None
     if not isinstance(env.action_space, gym.spaces.Box):
         env.close()
         raise UsageError(

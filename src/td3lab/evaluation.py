@@ -44,6 +44,10 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         first = True
         while True:
             action = agent.policy(obs)
+            if first and not agent.has_critics:
+                q1s.append(float("nan"))
+                qmins.append(float("nan"))
+                first = False
             if first:
                 obs_t = torch.as_tensor(obs, dtype=torch.float32, device=agent.device)
                 act_t = torch.as_tensor(action, dtype=torch.float32, device=agent.device)

@@ -57,10 +57,12 @@ def need(cfg: Config, obs_dim: int, act_dim: int, buffer: bool = True) -> Need:
     row = 2 * obs_dim + act_dim + 2  # obs, next_obs, action, reward, terminated
     # Forward and backward activations of the actor and of every critic and its target.
     activations = cfg.batch_size * sum(net.hidden) * (1 + 2 * cfg.n_critics) * 4
+    # The loop samples train_freq batches at once, and one more when it collects ahead.
+    batches = cfg.train_freq + 1
     return Need(
         buffer=cfg.buffer_size * row * FLOAT_BYTES if buffer else 0,
         networks=params * PARAM_COPIES * FLOAT_BYTES,
-        batch=(activations + cfg.batch_size * row) * FLOAT_BYTES,
+        batch=(activations + batches * cfg.batch_size * row) * FLOAT_BYTES,
     )
 
 
@@ -73,14 +75,25 @@ def available_host() -> int | None:
                 found.append(int(line.split()[1]) * 1024)
     except (OSError, ValueError, IndexError):
         pass
-    try:
-        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
-        used = Path("/sys/fs/cgroup/memory.current").read_text().strip()
-        if limit != "max":
-            found.append(int(limit) - int(used))
-    except (OSError, ValueError):
-        pass
+    found += _cgroup_available()
     return min(found) if found else None
+
+
+def _cgroup_available() -> list[int]:
+    """Room left under this process's cgroup (v2) memory limit, page cache it could
+    reclaim (inactive files) not counted as used; empty without such a limit."""
+    try:
+        entry = Path("/proc/self/cgroup").read_text().splitlines()
+        rel = next(line.split(":", 2)[2] for line in entry if line.startswith("0::"))
+        folder = Path("/sys/fs/cgroup") / rel.lstrip("/")
+        limit = (folder / "memory.max").read_text().strip()
+        if limit == "max":
+            return []
+        used = int((folder / "memory.current").read_text())
+        stat = dict(line.split() for line in (folder / "memory.stat").read_text().splitlines())
+        return [int(limit) - used + int(stat.get("inactive_file", 0))]
+    except (OSError, ValueError, StopIteration):
+        return []
 
 
 def _gib(n: int) -> str:

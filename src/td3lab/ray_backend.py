@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import logging
 import os
 import re
@@ -75,7 +74,6 @@ RESTORE_TIMEOUT_S = 900.0  # a task waiting for its run folder from the driver
 INTERRUPT_GRACE_S = 30.0  # a cancelled training's time to checkpoint and send it
 TAKE_BYTES = 256 * 2**20  # the driver takes about this much of the files at a time
 DEFAULT_RETRIES = 3
-DEFAULT_PROGRESS_S = 60.0
 
 
 class TrainingDied(Exception):
@@ -138,8 +136,9 @@ def _bundle_bytes(payload: Any) -> int:
 
 
 def _skipped(rel: Path) -> bool:
-    """The lock and temporary files (`.lock`, `.NAME.tmp`) never travel."""
-    return any(part.startswith(".") for part in rel.parts)
+    """The lock, temporary files (`.lock`, `.NAME.tmp`) and checkpoints set aside as
+    damaged (`NAME.damaged`) never travel."""
+    return any(part.startswith(".") for part in rel.parts) or rel.name.endswith(".damaged")
 
 
 def _checkpoint_step(name: str) -> int | None:
@@ -221,52 +220,6 @@ def append_bytes(path: Path, data: bytes) -> None:
     except FileNotFoundError:
         old = b""
     atomic_write_bytes(path, old + data)
-
-
-def _last_row(path: Path) -> dict[str, str] | None:
-    """The last complete row of a CSV, read from its end (the file may be growing)."""
-    try:
-        with open(path, "rb") as f:
-            header = f.readline().decode(errors="replace")
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            f.seek(max(0, size - 8192))
-            tail = f.read().decode(errors="replace")
-    except OSError:
-        return None
-    lines = tail.split("\n")[:-1]  # the part after the last newline is not a row yet
-    if not lines or (len(lines) == 1 and size <= len(header)):
-        return None
-    names = next(csv.reader([header]), [])
-    values = next(csv.reader([lines[-1]]), [])
-    if len(values) != len(names) or values == names:
-        return None
-    return dict(zip(names, values, strict=True))
-
-
-def _number(value: Any) -> float | None:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return None
-
-
-def read_progress(folder: Path) -> dict[str, Any]:
-    """Steps done, and the last evaluation, from what the training has written so far."""
-    steps = 0
-    for name in ("episodes.csv", "train.csv"):
-        row = _last_row(folder / name)
-        if row and _number(row.get("step")) is not None:
-            steps = max(steps, int(_number(row["step"]) or 0))
-    status = compare._status(folder)
-    if isinstance(status.get("steps_done"), int):
-        steps = max(steps, status["steps_done"])
-    row = _last_row(folder / "evals.csv")
-    return {
-        "steps": steps,
-        "eval": _number(row.get("return_mean")) if row else None,
-        "eval_step": int(_number(row.get("step")) or 0) if row else None,
-    }
 
 
 # ---------------------------------------------------------------------------------- task
@@ -426,7 +379,7 @@ class Attempt:
         if spec["config_toml"] is not None:
             self.config_file = self.tmp / "config.toml"
             self.config_file.write_bytes(spec["config_toml"])
-        self.base_steps = read_progress(self.folder)["steps"]
+        self.base_steps = compare.read_progress(self.folder)["steps"]
 
     def _remove_stale(self, root: Path) -> None:
         """Folders that attempts of this run left behind when their worker was killed."""
@@ -509,7 +462,7 @@ class Attempt:
         return (st.st_ino, st.st_size, st.st_mtime_ns)
 
     def _progress(self) -> dict[str, Any]:
-        progress = read_progress(self.folder)
+        progress = compare.read_progress(self.folder)
         elapsed = time.monotonic() - self.started
         done = progress["steps"] - self.base_steps
         progress["steps_per_s"] = done / elapsed if elapsed > 0 and done > 0 else None
@@ -682,9 +635,7 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     retries = DEFAULT_RETRIES if args.max_retries is None else args.max_retries
     if retries < 0:
         raise UsageError("--max-retries must be 0 or more")
-    every = DEFAULT_PROGRESS_S if args.progress_every is None else args.progress_every
-    if every < 0:
-        raise UsageError("--progress-every must be 0 or more")
+    every = compare.progress_every(args)
     return {
         "threads": threads,
         "max_concurrent": args.max_concurrent,
@@ -697,6 +648,8 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
 def run_compare_ray(args: argparse.Namespace) -> int:
     opts = _options(args)
     runs = compare.plan(args)
+    for warning in compare.config_warnings(runs):
+        print(f"td3lab compare: warning: {warning}", file=sys.stderr, flush=True)
     for p in runs:
         device = str(p.config.get("device", "cpu"))
         if device.startswith("cuda:"):
@@ -781,6 +734,8 @@ class Sweep:
         self.marker = f".ray-shared-{self.token[:12]}"
         self.config_toml = Path(args.config).read_bytes() if args.config is not None else None
         self.last_progress = time.monotonic()
+        self.start = {p.folder.name: compare.read_progress(p.folder)["steps"] for p in todo}
+        self.total = sum(p.config.get("total_steps", 0) - self.start[p.folder.name] for p in todo)
 
     # ---------------------------------------------------------------- setup
     def _spec(self, p: Planned) -> dict[str, Any]:
@@ -928,6 +883,12 @@ class Sweep:
         if not every or now - self.last_progress < every:
             return
         self.last_progress = now
+        done = sum(
+            max(0, st.progress.get("steps", self.start[name]) - self.start[name])
+            for name, st in self.states.items()
+        )
+        rates = [st.progress.get("steps_per_s") or 0 for st in self.running.values()]
+        print(compare.job_line(done, self.total, sum(rates) or None), flush=True)
         waiting = 0
         for st in sorted(self.running.values(), key=lambda s: s.p.label):
             if not st.attempts:

@@ -191,7 +191,7 @@ class Trainer:
         if error.errno == errno.ENOSPC:
             reason = "no space left on device"
         else:
-            reason = error.strerror or type(error).__name__
+            reason = error.strerror or str(error) or type(error).__name__
         where = f" writing {error.filename}" if error.filename else ""
         kept = (
             f"the last checkpoint at step {self.last_checkpoint} is intact"
@@ -456,7 +456,17 @@ class Trainer:
         run.json leaves it "running" with a surplus checkpoint until this is done."""
         self.started = time.perf_counter()
         self._prune()
-        self.write_status("finished")
+        try:
+            status = json.loads((self.out / "run.json").read_text())
+        except (OSError, ValueError, RecursionError):
+            status = {}
+        # A run.json that says finished holds the real run's figures (rates, compile time).
+        if not (
+            isinstance(status, dict)
+            and status.get("status") == "finished"
+            and status.get("steps_done") == self.step
+        ):
+            self.write_status("finished")
         self._close_logs()
 
     def load_checkpoint(self, path: Path) -> None:
@@ -471,15 +481,12 @@ class Trainer:
         state = loaded.json("state")
         t = loaded.tensors
         agent, buf = self.agent, self.buffer
-        check_state(self, state, t, path)
         try:
+            check_state(self, state, t, path)
             ckpt.load_networks(agent, loaded, tuple(agent.networks()))
-            ckpt.load_optimizer(
-                agent.actor_optimizer, "actor", loaded, state["optimizer_groups"]["actor"]
-            )
-            ckpt.load_optimizer(
-                agent.critic_optimizer, "critic", loaded, state["optimizer_groups"]["critic"]
-            )
+            # The config's own settings: check_state found the file's equal to them.
+            for name, opt in (("actor", agent.actor_optimizer), ("critic", agent.critic_optimizer)):
+                ckpt.load_optimizer(opt, name, loaded, opt.state_dict()["param_groups"])
             n = t["buffer.obs"].shape[0]
             for name in BUFFER_FIELDS:
                 target = getattr(buf, name)
@@ -505,7 +512,7 @@ class Trainer:
             self.csv_rows = state["csv_rows"]
         except UsageError:
             raise
-        except (KeyError, TypeError, ValueError, RuntimeError, OverflowError) as e:
+        except (KeyError, TypeError, ValueError, RuntimeError, OverflowError, RecursionError) as e:
             raise UsageError(f"{path} is an incomplete or damaged checkpoint ({e!r})") from None
         self.resumed_from = self.last_checkpoint = self.step
 
@@ -527,7 +534,7 @@ class Trainer:
             raise UsageError(f"{run} is not a td3lab run folder (no config.json)")
         try:
             values = json.loads(config_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (ValueError, RecursionError):  # JSONDecodeError and UnicodeDecodeError too
             raise UsageError(f"{config_path} is not valid JSON") from None
         if not isinstance(values, dict):
             raise UsageError(f"{config_path} holds no config")
@@ -597,7 +604,10 @@ def _is_int(v: Any, lo: int = 0, hi: int = 2**63 - 1) -> bool:
 
 
 def _is_float(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    try:
+        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    except OverflowError:  # an int too large for a float
+        return False
 
 
 def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: Path) -> None:
@@ -620,18 +630,24 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
     need(_is_int(step, 0, cfg.total_steps), f"step {step!r} is not in [0, {cfg.total_steps}]")
     need(_is_int(state["episode"], 0, step), f"episode {state['episode']!r} is impossible")
     counts = expected_counts(cfg, step)
+    # Integers, not only equal values: 2.0 == 2 and True == 1 in Python.
     for key in ("updates", "actor_updates", "evaluations", "buffer_pos"):
         need(
-            state[key] == counts[key],
+            _is_int(state[key]) and state[key] == counts[key],
             f"{key} {state[key]!r} should be {counts[key]} at step {step}",
         )
+    stats_counts = state["stats_counts"]
     need(
-        state["stats_counts"] == [counts["stats_critic"], counts["stats_actor"]],
-        f"stats_counts {state['stats_counts']!r} do not match step {step}",
+        isinstance(stats_counts, list)
+        and all(_is_int(x) for x in stats_counts)
+        and stats_counts == [counts["stats_critic"], counts["stats_actor"]],
+        f"stats_counts {stats_counts!r} do not match step {step}",
     )
     rows = state["csv_rows"]
     need(
-        rows
+        isinstance(rows, dict)
+        and all(_is_int(x) for x in rows.values())
+        and rows
         == {
             "episodes": state["episode"],
             "evals": counts["evaluations"],
@@ -675,7 +691,7 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
         and py_rng[0] == 3
         and isinstance(py_rng[1], list)
         and len(py_rng[1]) == 625
-        and all(_is_int(x, 0, 2**32) for x in py_rng[1])
+        and all(_is_int(x, 0, 2**32 - 1) for x in py_rng[1])
         and (py_rng[2] is None or _is_float(py_rng[2])),
         "python_rng is not a state of Python's generator",
     )
@@ -683,18 +699,21 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
     need(isinstance(groups, dict) and set(groups) == {"actor", "critic"}, "optimizer_groups wrong")
     for name, opt in (("actor", agent.actor_optimizer), ("critic", agent.critic_optimizer)):
         fresh = json.loads(json.dumps(opt.state_dict()["param_groups"]))
-        if groups[name] != fresh:
-            plain = (
-                all(
-                    isinstance(g, dict)
-                    and not (g.get("amsgrad") or g.get("maximize") or g.get("weight_decay"))
-                    for g in groups[name]
-                )
-                if isinstance(groups[name], list)
-                else True
-            )
-            need(plain, f"optimizer '{name}' is not plain Adam")
-            need(False, f"optimizer '{name}' settings do not match this config")
+        saved = groups[name]
+        need(
+            isinstance(saved, list)
+            and len(saved) == len(fresh)
+            and all(isinstance(g, dict) for g in saved),
+            f"optimizer '{name}' groups are not Adam's",
+        )
+        plain = not any(
+            g.get("amsgrad") or g.get("maximize") or g.get("weight_decay") for g in saved
+        )
+        need(plain, f"optimizer '{name}' is not plain Adam")
+        # The settings that change the arithmetic; keys a torch version adds or drops aside.
+        for g, f in zip(saved, fresh, strict=True):
+            for key in ("lr", "betas", "eps"):
+                need(g.get(key) == f[key], f"optimizer '{name}' {key} does not match this config")
 
     # Tensors: exactly the expected names, shapes and dtypes; finite where they must be.
     n, k = counts["buffer_size"], None
@@ -721,7 +740,9 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
     need("episode.actions" in t, "tensor episode.actions is missing")
     k = t["episode.actions"].shape[0]
     need(
-        tuple(t["episode.actions"].shape) == (k, act_dim) and k <= step,
+        tuple(t["episode.actions"].shape) == (k, act_dim)
+        and k <= step
+        and t["episode.actions"].dtype == torch.float64,
         f"tensor episode.actions has shape {tuple(t['episode.actions'].shape)}",
     )
     optimizer_keys = set()
@@ -731,14 +752,30 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
     ):
         params = [p for g in opt.param_groups for p in g["params"]]
         if stepped:
-            optimizer_keys |= {
-                f"opt.{name}.{i}.{f}"
-                for i in range(len(params))
-                for f in ("step", "exp_avg", "exp_avg_sq")
-            }
+            for i, param in enumerate(params):
+                for f, shape in (
+                    ("step", ()),
+                    ("exp_avg", param.shape),
+                    ("exp_avg_sq", param.shape),
+                ):
+                    key = f"opt.{name}.{i}.{f}"
+                    optimizer_keys.add(key)
+                    value = t.get(key)
+                    need(
+                        value is not None
+                        and tuple(value.shape) == tuple(shape)
+                        and value.dtype == torch.float32,
+                        f"optimizer tensor {key} is missing or has the wrong shape or dtype",
+                    )
     network_keys = set(ckpt.network_tensors(agent, tuple(agent.networks())))
     expected = set(shapes) | {"episode.actions"} | optimizer_keys | network_keys
     need(set(t) == expected, f"tensors {sorted(set(t) ^ expected)[:3]} are unexpected or missing")
+    for key, value in ckpt.network_tensors(agent, tuple(agent.networks())).items():
+        need(
+            t[key].shape == value.shape and t[key].dtype == value.dtype,
+            f"tensor {key} has shape {tuple(t[key].shape)} {t[key].dtype}, this network "
+            f"spec needs {tuple(value.shape)} {value.dtype}",
+        )
     for key, value in t.items():
         if value.is_floating_point():
             need(bool(torch.isfinite(value).all()), f"{key} holds NaN or infinite values")

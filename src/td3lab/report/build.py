@@ -68,13 +68,23 @@ def _summary(s: Summary, n_seeds: int, fmt=_num) -> str:
     return text if s.n == n_seeds else f"{text} (n={s.n})"
 
 
+# Fewer seeds than this give no interval: a percentile bootstrap of 2 values only ever
+# returns their min and max (or, for a probability of improvement, often exactly 0 or 1),
+# which reads as certainty. rliable's authors ask for intervals and enough runs to mean them.
+MIN_SEEDS_FOR_CI = 3
+# Fewer evaluations per run than this, and the report says its curves are points.
+MIN_EVALS = 3
+
+
 def _ci(point_lo_hi: tuple[float, float, float], n: int, fmt=_num) -> str:
-    """Point [lo, hi]; with one seed there is nothing to resample, so no interval."""
+    """Point [lo, hi]; with fewer than MIN_SEEDS_FOR_CI seeds the point alone, marked."""
     point, lo, hi = point_lo_hi
     if not math.isfinite(point):
         return "—"
     if n < 2:
         return f"{fmt(point)} (1 seed, no CI)"
+    if n < MIN_SEEDS_FOR_CI:
+        return f"{fmt(point)} ({n} seeds, too few for a CI)"
     return f"{fmt(point)} [{fmt(lo)}, {fmt(hi)}]"
 
 
@@ -115,6 +125,19 @@ def analyse(
             warnings.append(
                 f"{g.label}: seed(s) {', '.join(map(str, dupes))} appear in more than one run "
                 "folder; each folder counts as a seed"
+            )
+        if len(g.runs) < MIN_SEEDS_FOR_CI:
+            warnings.append(
+                f"{g.label}: {len(g.runs)} seed(s); confidence intervals and probabilities of "
+                f"improvement need at least {MIN_SEEDS_FOR_CI}, so they are shown as points "
+                "only: read its numbers as indicative"
+            )
+        fewest = min(r.evals["step"].size for r in g.runs)
+        if fewest < MIN_EVALS:
+            warnings.append(
+                f"{g.label}: a run has {fewest} evaluation(s); its evaluation curves are "
+                "points, and the late-phase std and stability word are not measured "
+                "(eval_every against total_steps)"
             )
     envs = list(dict.fromkeys(g.env_id for g in groups))
     thresholds = {e: env_threshold(e) if threshold == "auto" else threshold for e in envs}

@@ -48,11 +48,23 @@ def align_on_x(pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, 
     return common, np.asarray(ys)
 
 
+# Up to this many points a curve is drawn with markers: a single point (one evaluation)
+# is invisible as a line alone.
+FEW_POINTS = 30
+
+
+def _marker(n: int) -> dict:
+    return {"marker": "o", "ms": 4} if n <= FEW_POINTS else {}
+
+
 def _band(ax, x: np.ndarray, ys: np.ndarray, color, label: str, reps: int) -> None:
     mean, lo, hi = stats.bootstrap_mean_band(ys, reps)
-    ax.plot(x, mean, color=color, lw=2, label=label)
+    ax.plot(x, mean, color=color, lw=2, label=label, **_marker(x.size))
     if ys.shape[0] > 1:
-        ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
+        if x.size == 1:  # a band of one point: an error bar
+            ax.errorbar(x, mean, yerr=[mean - lo, hi - mean], color=color, capsize=4, lw=1)
+        else:
+            ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
 
 
 def _threshold(ax, threshold: float | None) -> None:
@@ -139,7 +151,10 @@ def comparison_figure(
         else:
             x, ys = _on_common_time([(e["wall_time"], e["return_mean"]) for e in evals])
         if x.size:
-            _band(ax, x, ys, color, f"{gm.group.label} ({ys.shape[0]} seed(s))", reps)
+            shown = f"{ys.shape[0]} seed(s)"
+            if ys.shape[0] < len(evals):  # the seeds' evaluations share no step or time span
+                shown = f"{ys.shape[0]} of {len(evals)} seeds: no common span"
+            _band(ax, x, ys, color, f"{gm.group.label} ({shown})", reps)
     _threshold(ax, threshold)
     if against == "steps":
         ax.set_xlabel("environment steps")
@@ -187,12 +202,13 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
                 x, ys = align_on_x([(e["step"], e[column]) for e in evals])
                 if x.size:
                     mean = stats.bootstrap_mean_band(ys, reps)[0]
-                    ax.plot(x, mean, color=color, ls=ls, lw=1.5, label=label)
+                    ax.plot(x, mean, color=color, ls=ls, lw=1.5, label=label, **_marker(x.size))
             ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, "no evaluation yet", ha="center", transform=ax.transAxes)
         ax.set_title(f"{gm.group.label} ({len(gm.runs)} seed(s))", fontsize=9)
         ax.set_xlabel("environment steps", fontsize=8)
+        ax.set_ylabel("return from s₀ (mean over seeds)", fontsize=8)
         ax.grid(alpha=0.3)
     fig.suptitle("Overestimation: critic estimate vs. discounted return earned", fontsize=11)
     fig.tight_layout()

@@ -183,10 +183,10 @@ class GroupMetrics:
 def stability_word(std_late: float, drop: float, scale: float) -> str:
     """Very High / High / Moderate / Low from std/scale and drop/scale (STABILITY_WORDS).
 
-    A measure that is NaN (too few evaluations, no episodes) does not count against a word;
-    with both NaN there is no word.
+    The word rests on both measures: with either NaN (too few evaluations in the late
+    phase, too few episodes for a moving average) there is no word.
     """
-    if not (np.isfinite(scale) and scale > 0) or not (np.isfinite(std_late) or np.isfinite(drop)):
+    if not (np.isfinite(scale) and scale > 0) or not (np.isfinite(std_late) and np.isfinite(drop)):
         return "—"
     r_std, r_drop = std_late / scale, drop / scale
     for word, max_std, max_drop in STABILITY_WORDS:
