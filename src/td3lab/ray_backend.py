@@ -735,6 +735,7 @@ class Sweep:
         self.config_toml = Path(args.config).read_bytes() if args.config is not None else None
         self.last_progress = time.monotonic()
         self.start = {p.folder.name: compare.read_progress(p.folder)["steps"] for p in todo}
+        self.projected = False
         self.total = sum(p.config.get("total_steps", 0) - self.start[p.folder.name] for p in todo)
 
     # ---------------------------------------------------------------- setup
@@ -887,8 +888,15 @@ class Sweep:
             max(0, st.progress.get("steps", self.start[name]) - self.start[name])
             for name, st in self.states.items()
         )
-        rates = [st.progress.get("steps_per_s") or 0 for st in self.running.values()]
-        print(compare.job_line(done, self.total, sum(rates) or None), flush=True)
+        rate = sum(st.progress.get("steps_per_s") or 0 for st in self.running.values()) or None
+        if rate and not self.projected:
+            self.projected = True
+            print(
+                f"td3lab compare: projected total {duration(self.total / rate)} for "
+                f"{self.total:,} steps at the first measured {rate:,.0f} steps/s",
+                flush=True,
+            )
+        print(compare.job_line(done, self.total, rate), flush=True)
         waiting = 0
         for st in sorted(self.running.values(), key=lambda s: s.p.label):
             if not st.attempts:
