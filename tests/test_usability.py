@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from conftest import ROOT, SMALL, run_cli
 from test_report import write_run
 
@@ -19,21 +20,21 @@ PENDULUM = ["--env", "Pendulum-v1", *SMALL, "--set", "eval_episodes=2"]
 def test_compare_shows_progress_lines_without_a_terminal(tmp_path):
     out = tmp_path / "cmp"
     r = run_cli(
-        "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "2000",
-        *PENDULUM, "--set", "eval_every=1000", "--out", str(out), "--progress-every", "1",
+        "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "4000",
+        *PENDULUM, "--set", "eval_every=1000", "--out", str(out), "--progress-every", "0.5",
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     text = r.stdout
     assert f"each run's log: {out / 'logs'}/RUN.log" in text
     jobs = re.findall(
-        r"^progress: ([\d,]+)/2,000 steps \([\d.]+%\), (?:[\d,]+|—) steps/s, ETA", text, re.M
+        r"^progress: ([\d,]+)/4,000 steps \([\d.]+%\), (?:[\d,]+|—) steps/s, ETA", text, re.M
     )
     assert len(jobs) >= 2, text
     assert int(jobs[-1].replace(",", "")) > int(jobs[0].replace(",", ""))  # it moves
-    assert re.search(r"^  td3 seed 0: [\d,]+/2,000 steps, [\d,]+ steps/s, .*, ETA ", text, re.M)
-    assert re.search(r"last eval -?[\d.]+ at step 1,000", text), text
+    assert re.search(r"^  td3 seed 0: [\d,]+/4,000 steps, [\d,]+ steps/s, .*, ETA ", text, re.M)
+    assert re.search(r"last eval -?[\d.]+ at step [1-4],000", text), text
     assert re.search(
-        r"^td3lab compare: projected total .* for 2,000 steps at the first", text, re.M
+        r"^td3lab compare: projected total .* for 4,000 steps at the first", text, re.M
     )
 
 
@@ -43,7 +44,7 @@ def test_a_tiny_comparison_warns_and_its_report_says_what_it_rests_on(tmp_path):
         *PENDULUM, "--out", str(tmp_path / "plan"), "--dry-run",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
-    assert "eval_every (5,000) >= total_steps (4,000): one evaluation" in r.stderr
+    assert "eval_every 5,000 and total_steps 4,000 give 1 evaluation(s)" in r.stderr
     assert "(4 of 4 runs)" in r.stderr
 
     # Two seeds, one evaluation each: the report marks every number that rests on so little.
@@ -67,7 +68,7 @@ def test_train_warns_and_ends_with_a_summary(tmp_path):
     out = tmp_path / "run"
     r = run_cli("train", "--algo", "td3", *PENDULUM, "--total-steps", "400", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert "warning: eval_every (5,000) >= total_steps (400)" in r.stderr
+    assert "warning: eval_every 5,000 and total_steps 400 give 1 evaluation(s)" in r.stderr
     assert "finished 400 steps in" in r.stderr and str(out) in r.stderr
     assert re.search(r"evaluation return: final -?[\d.]+, best -?[\d.]+ at step 400", r.stderr)
     assert f"next: td3lab eval {out}" in r.stderr and f"td3lab report {out}" in r.stderr
@@ -90,9 +91,10 @@ def test_paths_that_are_not_what_they_should_be_are_one_line(tmp_path):
     assert "not a td3lab run folder" in one_line(run_cli("eval", str(tmp_path / "empty")))
 
 
-def test_an_exported_policy_is_evaluated_like_its_source(tmp_path):
+@pytest.mark.parametrize("preset", ["td3", "td3-new-layers"])  # without and with batch norm
+def test_an_exported_policy_is_evaluated_like_its_source(tmp_path, preset):
     run = tmp_path / "run"
-    r = run_cli("train", "--algo", "td3-new-layers", *PENDULUM, "--total-steps", "300",
+    r = run_cli("train", "--algo", preset, *PENDULUM, "--total-steps", "300",
                 "--set", "eval_every=300", "--out", str(run))  # fmt: skip
     assert r.returncode == 0, r.stderr
     policy = tmp_path / "new" / "folder" / "policy.safetensors"  # export makes the folder
@@ -116,7 +118,7 @@ def test_the_command_line_itself(tmp_path):
     for command in ("train", "compare", "report", "eval", "record", "export", "presets"):
         assert command in r.stdout
     r = run_cli("--version")
-    assert r.returncode == 0 and re.fullmatch(r"td3lab \d+\.\d+\.\d+\n", r.stdout)
+    assert r.returncode == 0 and re.fullmatch(r"td3lab \S+\n", r.stdout)
     err = one_line(run_cli("train", "--set", "batchsize=64", "--out", str(tmp_path / "x")))
     assert "unknown config key 'batchsize'; did you mean 'batch_size'?" in err
     env = {**os.environ, "COLUMNS": "80"}

@@ -273,6 +273,7 @@ def load_exported(
     the JSON spec beside them). It has no trained critics: `agent.has_critics` is False."""
     from td3lab.agent import TD3Agent
     from td3lab.envs import env_id_from_file, make_env
+    from td3lab.memory import check_fits
 
     loaded = read(path, formats=(EXPORT_FORMAT,))
     spec_path = path.with_suffix(".json")
@@ -294,9 +295,17 @@ def load_exported(
     env = make_env(cfg.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
-    agent = TD3Agent(cfg, obs_dim, act_dim, device or torch.device("cpu"))
-    state = agent.actor.state_dict()
     t = loaded.tensors
+    # The spec's layers against the file's tensors before anything is allocated for them.
+    sizes = [obs_dim, *cfg.network.hidden, act_dim]
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        w, b = t.get(f"{i}.weight"), t.get(f"{i}.bias")
+        if w is None or b is None or tuple(w.shape) != (n_out, n_in) or tuple(b.shape) != (n_out,):
+            raise UsageError(f"{path}: layer {i} does not match {spec_path} and {cfg.env_id}")
+    device = device or torch.device("cpu")
+    check_fits(cfg, obs_dim, act_dim, device, buffer=False)
+    agent = TD3Agent(cfg, obs_dim, act_dim, device)
+    state = agent.actor.state_dict()
     try:
         for key in state:
             _, kind, rest = key.split(".", 2)  # net.weights.0, net.norms.0.running_mean
@@ -310,6 +319,8 @@ def load_exported(
                 state[key] = t[f"{i}.{name}"]
     except KeyError as e:
         raise UsageError(f"{path} lacks the tensor {e} its spec needs") from None
+    except (RuntimeError, ValueError) as e:
+        raise UsageError(f"{path} does not match its spec ({e})") from None
     load_module(agent.actor, state, "actor", path)
     check_finite(t, path)
     agent.has_critics = False

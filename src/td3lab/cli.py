@@ -175,10 +175,12 @@ def _summary(trainer: Any) -> None:
             f"  evaluation return: final {trainer.last_eval:.1f}, best {best[0]:.1f} "
             f"at step {best[1]:,}"
         )
+    best_file = ", best.safetensors" if best is not None else ""
+    which = "" if best is not None else " --checkpoint last"
     lines += [
-        f"  files: {out}/episodes.csv, evals.csv, train.csv, best.safetensors, checkpoints/",
-        f"  next: td3lab eval {out} --episodes 100 | td3lab record {out} --out walker.mp4 "
-        f"| td3lab report {out}",
+        f"  files: {out}/episodes.csv, evals.csv, train.csv{best_file}, checkpoints/",
+        f"  next: td3lab eval {out}{which} --episodes 100 | td3lab record {out}{which} "
+        f"--out video.mp4 | td3lab report {out}",
     ]
     print("\n".join(lines), file=sys.stderr)
 

@@ -13,7 +13,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -247,7 +249,7 @@ def _status(folder: Path) -> dict[str, Any]:
     try:
         with open(folder / "run.json", encoding="utf-8") as f:
             status = json.load(f)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+    except (OSError, ValueError, RecursionError):
         return {}
     return status if isinstance(status, dict) else {}
 
@@ -274,10 +276,23 @@ def last_row(path: Path) -> dict[str, str] | None:
 
 
 def number(value: Any) -> float | None:
+    """A finite number, or None."""
     try:
-        return float(value)
-    except (TypeError, ValueError):
+        x = float(value)
+    except (TypeError, ValueError, OverflowError):
         return None
+    return x if math.isfinite(x) else None
+
+
+def resume_step(folder: Path) -> int:
+    """The step a run carries on from: its latest checkpoint's (0 without one). Read from
+    the file names alone: the rows after it are written again."""
+    steps = [
+        int(m.group(1))
+        for p in (folder / "checkpoints").glob("step-*.safetensors")
+        if (m := re.match(r"^step-(\d+)\.safetensors$", p.name))
+    ]
+    return max(steps, default=0)
 
 
 def read_progress(folder: Path) -> dict[str, Any]:
@@ -387,11 +402,10 @@ class JobProgress:
     A bar on a terminal; otherwise (a log, `make train > job.log`) one block of lines
     every `every` seconds. Rates are measured from what each run has written so far."""
 
-    def __init__(self, runs: list[Planned], every: float, workers: int) -> None:
+    def __init__(self, runs: list[Planned], every: float) -> None:
         self.every = every
-        self.workers = workers
         self.todo = [p for p in runs if p.state != "finished"]
-        self.start = {p.folder: read_progress(p.folder)["steps"] for p in self.todo}
+        self.start = {p.folder: resume_step(p.folder) for p in self.todo}
         self.total = sum(_total(p) - self.start[p.folder] for p in self.todo)
         # (time, steps) of each run when first seen and when first seen to have moved on
         self.seen: dict[Path, tuple[float, int]] = {}
@@ -403,7 +417,9 @@ class JobProgress:
         if every > 0 and sys.stdout.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.total, unit="step", dynamic_ncols=True, smoothing=0.1)
+            self.bar = tqdm(
+                total=self.total, unit="step", dynamic_ncols=True, smoothing=0.1, file=sys.stdout
+            )
 
     def _run(self, p: Planned, now: float) -> dict[str, Any]:
         """A run's progress; its rate from the first step it was seen to take (so that the
@@ -419,7 +435,15 @@ class JobProgress:
 
     def tick(self, running: list[Planned]) -> None:
         """Called from the loop; draws when the interval has passed (a bar: every second).
-        The job's rate is over the whole job so far, starts and evaluations included."""
+        What the runs write is read as it is being written: nothing it holds may stop the
+        job, so a row that cannot be read shows as no progress."""
+        try:
+            self._tick(running)
+        except Exception:  # noqa: BLE001 - a display, never a reason to abandon trainings
+            pass
+
+    def _tick(self, running: list[Planned]) -> None:
+        """The job's rate is over the whole job so far, starts and evaluations included."""
         now = time.monotonic()
         interval = 1.0 if self.bar is not None else self.every
         if not self.every or now - self.last < interval:
@@ -437,7 +461,7 @@ class JobProgress:
         measured = now - self.job_first[0] if self.job_first else 0.0
         if rate and not self.projected and measured >= min(30.0, 2 * self.every):
             self.projected = True
-            self._say(
+            self.say(
                 f"td3lab compare: projected total {duration(self.total / rate)} for "
                 f"{self.total:,} steps at the first measured {rate:,.0f} steps/s; ETA now "
                 f"{duration((self.total - done) / rate)}"
@@ -464,9 +488,10 @@ class JobProgress:
         eta = (total - s["steps"]) / rate if rate else None
         return f"{line}, ETA {duration(eta)}"
 
-    def _say(self, text: str) -> None:
+    def say(self, text: str) -> None:
+        """A line that must not be drawn over by the bar."""
         if self.bar is not None:
-            self.bar.write(text)
+            self.bar.write(text, file=sys.stdout)
         else:
             print(text, flush=True)
 
@@ -504,10 +529,11 @@ class Tally:
             "failed": [],
         }
         self.notes: list[str] = []  # extra summary lines (the Ray backend's retries)
+        self.say = lambda text: print(text, flush=True)  # a progress bar's, while there is one
 
     def report(self, p: Planned, text: str) -> None:
         self.done += 1
-        print(f"[{self.done}/{self.total}] {p.label}: {text}", flush=True)
+        self.say(f"[{self.done}/{self.total}] {p.label}: {text}")
 
     def skip_finished(self, runs: list[Planned]) -> None:
         for p in runs:
@@ -598,6 +624,7 @@ def _run_local(args: argparse.Namespace) -> int:
         args.workers = 1
     cores = cpu_cores()
     _threads(args, cores, args.workers)  # refuse an impossible split before planning
+    every = progress_every(args)
     runs = plan(args)
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
@@ -622,13 +649,14 @@ def _run_local(args: argparse.Namespace) -> int:
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     lock = _lock(out)  # held until this process exits
-    every = progress_every(args)
     if todo:
-        print(f"  each run's log: {logs}/RUN.log; progress every {every:g} s", flush=True)
+        shown = f"progress every {every:g} s" if every else "no progress lines"
+        print(f"  each run's log: {logs}/RUN.log; {shown}", flush=True)
 
     tally = Tally(runs, out)
+    progress = JobProgress(runs, every)
+    tally.say = progress.say
     tally.skip_finished(runs)
-    progress = JobProgress(runs, every, workers)
 
     pending = deque(todo)
     running: dict[subprocess.Popen, tuple[Planned, float, Path]] = {}
@@ -677,8 +705,8 @@ def _run_local(args: argparse.Namespace) -> int:
 def progress_every(args: argparse.Namespace) -> float:
     every = getattr(args, "progress_every", None)
     every = DEFAULT_PROGRESS_S if every is None else every
-    if every < 0:
-        raise UsageError("--progress-every must be 0 or more")
+    if not (math.isfinite(every) and every >= 0):
+        raise UsageError("--progress-every must be a number of seconds, 0 or more")
     return every
 
 

@@ -342,10 +342,12 @@ def validate(cfg: Config) -> None:
 def warnings_for(cfg: Config) -> list[str]:
     """Valid configs that will not give what a user most likely wants: one line each."""
     out = []
-    if cfg.eval_episodes > 0 and cfg.eval_every >= cfg.total_steps:
+    evaluations = -(-cfg.total_steps // cfg.eval_every)  # every eval_every, and at the end
+    if cfg.eval_episodes > 0 and evaluations < 3:
         out.append(
-            f"eval_every ({cfg.eval_every:,}) >= total_steps ({cfg.total_steps:,}): one "
-            "evaluation, at the end, so the report's evaluation curves are single points"
+            f"eval_every {cfg.eval_every:,} and total_steps {cfg.total_steps:,} give "
+            f"{evaluations} evaluation(s); the report's evaluation curves and stability "
+            "need at least 3"
         )
     if cfg.learning_starts >= cfg.total_steps:
         out.append(

@@ -734,7 +734,7 @@ class Sweep:
         self.marker = f".ray-shared-{self.token[:12]}"
         self.config_toml = Path(args.config).read_bytes() if args.config is not None else None
         self.last_progress = time.monotonic()
-        self.start = {p.folder.name: compare.read_progress(p.folder)["steps"] for p in todo}
+        self.start = {p.folder.name: compare.resume_step(p.folder) for p in todo}
         self.projected = False
         self.total = sum(p.config.get("total_steps", 0) - self.start[p.folder.name] for p in todo)
 

@@ -57,12 +57,17 @@ def _marker(n: int) -> dict:
     return {"marker": "o", "ms": 4} if n <= FEW_POINTS else {}
 
 
+# Fewer seeds than this get no band: the report's tables give no interval either.
+MIN_SEEDS_FOR_BAND = 3
+
+
 def _band(ax, x: np.ndarray, ys: np.ndarray, color, label: str, reps: int) -> None:
     mean, lo, hi = stats.bootstrap_mean_band(ys, reps)
     ax.plot(x, mean, color=color, lw=2, label=label, **_marker(x.size))
-    if ys.shape[0] > 1:
+    if ys.shape[0] >= MIN_SEEDS_FOR_BAND:
         if x.size == 1:  # a band of one point: an error bar
-            ax.errorbar(x, mean, yerr=[mean - lo, hi - mean], color=color, capsize=4, lw=1)
+            yerr = np.clip([mean - lo, hi - mean], 0, None)
+            ax.errorbar(x, mean, yerr=yerr, color=color, capsize=4, lw=1)
         else:
             ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
 
@@ -86,6 +91,7 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
         smooth = np.asarray([m.smoothed[:n] for m in with_episodes])
         sigma = np.asarray([r.episodes["exploration_sigma"][:n] for r in runs]).mean(axis=0)
         many = len(runs) > 1
+        band = len(runs) >= MIN_SEEDS_FOR_BAND
         ax.plot(
             episodes,
             raw.mean(axis=0),
@@ -100,7 +106,8 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
             smooth,
             "tab:blue",
             f"moving average ({window} episodes)"
-            + (", mean and 95% band over seeds" if many else ""),
+            + (", mean over seeds" if many else "")
+            + (" and 95% band" if band else ""),
             reps,
         )
         for p in gm.inflections:
@@ -158,10 +165,10 @@ def comparison_figure(
     _threshold(ax, threshold)
     if against == "steps":
         ax.set_xlabel("environment steps")
-        ax.set_title("Evaluation return against environment steps (mean, 95% bootstrap band)")
+        ax.set_title("Evaluation return against environment steps (mean over seeds)")
     else:
         ax.set_xlabel("wall-clock time (s)")
-        ax.set_title("Evaluation return against wall-clock time (mean, 95% bootstrap band)")
+        ax.set_title("Evaluation return against wall-clock time (mean over seeds)")
     ax.set_ylabel("mean evaluation return")
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
@@ -232,7 +239,7 @@ def disagreement_figure(metrics: list[GroupMetrics], reps: int) -> bytes | None:
         return None
     ax.set_xlabel("environment steps")
     ax.set_ylabel("std across critics of Q_i(s, a)")
-    ax.set_title("Critic disagreement on training batches (mean, 95% bootstrap band)")
+    ax.set_title("Critic disagreement on training batches (mean over seeds)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
