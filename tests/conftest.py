@@ -67,3 +67,39 @@ def run_cli(
 @pytest.fixture
 def small_args() -> list[str]:
     return list(SMALL)
+
+
+# The run that the checkpoint and hardening tests resume, damage and compare against: td3 on
+# Pendulum-v1 for 2,000 steps, checkpoints at steps that fall mid-episode.
+RESUME_SETS = [
+    "network.hidden=[32,32]",
+    "learning_starts=300",
+    "buffer_size=5000",
+    "batch_size=32",
+    "log_every=100",
+    "eval_every=500",
+    "eval_episodes=2",
+    "checkpoint_every=330",  # not a multiple of the 200-step episodes: mid-episode checkpoints
+    "keep_checkpoints=3",
+]
+RESUME_TOTAL = 2000
+RESUME_TRAIN = [
+    "train",
+    "--algo",
+    "td3",
+    "--env",
+    "Pendulum-v1",
+    "--seed",
+    "5",
+    "--total-steps",
+    str(RESUME_TOTAL),
+] + [a for s in RESUME_SETS for a in ("--set", s)]
+
+
+@pytest.fixture(scope="session")
+def reference(tmp_path_factory):
+    """RESUME_TRAIN run once for the session; tests copy it before they change anything."""
+    out = tmp_path_factory.mktemp("ref") / "run"
+    r = run_cli(*RESUME_TRAIN, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return out

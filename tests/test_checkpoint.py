@@ -9,36 +9,14 @@ import time
 
 import pytest
 import torch
+from conftest import RESUME_SETS as SETS
+from conftest import RESUME_TRAIN as TRAIN
 from conftest import run_cli
 from safetensors.torch import load_file
 
 from td3lab import checkpoint as ckpt
 from td3lab.config import resolve
 from td3lab.trainer import Trainer
-
-SETS = [
-    "network.hidden=[32,32]",
-    "learning_starts=300",
-    "buffer_size=5000",
-    "batch_size=32",
-    "log_every=100",
-    "eval_every=500",
-    "eval_episodes=2",
-    "checkpoint_every=330",  # not a multiple of the 200-step episodes: mid-episode checkpoints
-    "keep_checkpoints=3",
-]
-TOTAL = 2000
-TRAIN = [
-    "train",
-    "--algo",
-    "td3",
-    "--env",
-    "Pendulum-v1",
-    "--seed",
-    "5",
-    "--total-steps",
-    str(TOTAL),
-] + [a for s in SETS for a in ("--set", s)]
 
 
 def rows(path):
@@ -52,14 +30,6 @@ def rows(path):
 def final_actor(run):
     last = ckpt.list_checkpoints(run)[-1]
     return {k: v for k, v in load_file(last).items() if k.startswith("net.actor.")}
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref") / "run"
-    r = run_cli(*TRAIN, "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return out
 
 
 def assert_same_run(a, b):

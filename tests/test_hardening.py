@@ -11,18 +11,12 @@ import sys
 
 import pytest
 import torch
+from conftest import RESUME_SETS as SETS
+from conftest import RESUME_TRAIN as TRAIN
 from conftest import ROOT, run_cli
-from test_checkpoint import SETS, TRAIN, assert_same_run
+from test_checkpoint import assert_same_run
 
 from td3lab import checkpoint as ckpt
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref") / "run"
-    r = run_cli(*TRAIN, "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return out
 
 
 def copy_run(reference, dest):

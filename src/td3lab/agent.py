@@ -376,7 +376,7 @@ def adam_state(optimizer: torch.optim.Adam, compiled: bool) -> AdamState:
     """The tensors of torch.optim.Adam's own state (created as Adam creates them where
     missing), so that checkpoints save and load the optimizer as before. Plain Adam only
     (no amsgrad, maximize or weight decay): `TD3Agent` builds it so, and
-    `checkpoint.load_optimizer` refuses anything else."""
+    `trainer.check_state` refuses a checkpoint that asks for anything else."""
     (group,) = optimizer.param_groups
     params = group["params"]
     for p in params:

@@ -207,24 +207,16 @@ def optimizer_tensors(name: str, optimizer: torch.optim.Optimizer) -> tuple[dict
     return tensors, sd["param_groups"]
 
 
-def load_optimizer(
-    optimizer: torch.optim.Optimizer, name: str, loaded: Loaded, groups: list
-) -> None:
+def load_optimizer(optimizer: torch.optim.Optimizer, name: str, loaded: Loaded) -> None:
+    """The file's Adam state (moments, step counts) into `optimizer`, under the optimizer's
+    own settings: the file's are never loaded (`trainer.check_state` has compared them and
+    the state's shapes with this config's)."""
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in prefixed(loaded.tensors, f"opt.{name}.").items():
         index, _, field = key.partition(".")
         state.setdefault(int(index), {})[field] = value
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-    for i, s in state.items():
-        for field, value in s.items():
-            if field != "step" and (i >= len(params) or value.shape != params[i].shape):
-                raise UsageError(f"{loaded.path}: optimizer '{name}' state has the wrong shape")
+    groups = optimizer.state_dict()["param_groups"]
     try:
-        for g in groups:
-            g["betas"] = tuple(g["betas"])
-        # td3lab's update steps plain Adam (agent.adam_step): a file asking for more is not ours.
-        if any(g.get("amsgrad") or g.get("maximize") or g.get("weight_decay") for g in groups):
-            raise UsageError(f"{loaded.path}: optimizer '{name}' is not plain Adam")
         optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (ValueError, KeyError, TypeError) as e:
         raise UsageError(f"{loaded.path}: optimizer '{name}' does not match ({e})") from None

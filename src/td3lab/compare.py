@@ -52,6 +52,11 @@ class Planned:
         return f"{self.algo}{grid} seed {self.seed}"
 
     @property
+    def total_steps(self) -> int:
+        total = self.config.get("total_steps", 0)
+        return total if isinstance(total, int) else 0
+
+    @property
     def sets(self) -> list[str]:
         return [f"{k}={v}" for k, v in self.grid]
 
@@ -284,13 +289,17 @@ def number(value: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+# A checkpoint's file name (td3lab.checkpoint writes them; importing it would import torch).
+CHECKPOINT_NAME = re.compile(r"^step-(\d+)\.safetensors$")
+
+
 def resume_step(folder: Path) -> int:
     """The step a run carries on from: its latest checkpoint's (0 without one). Read from
     the file names alone: the rows after it are written again."""
     steps = [
         int(m.group(1))
         for p in (folder / "checkpoints").glob("step-*.safetensors")
-        if (m := re.match(r"^step-(\d+)\.safetensors$", p.name))
+        if (m := CHECKPOINT_NAME.match(p.name))
     ]
     return max(steps, default=0)
 
@@ -406,7 +415,7 @@ class JobProgress:
         self.every = every
         self.todo = [p for p in runs if p.state != "finished"]
         self.start = {p.folder: resume_step(p.folder) for p in self.todo}
-        self.total = sum(_total(p) - self.start[p.folder] for p in self.todo)
+        self.total = sum(p.total_steps - self.start[p.folder] for p in self.todo)
         # (time, steps) of each run when first seen and when first seen to have moved on
         self.seen: dict[Path, tuple[float, int]] = {}
         self.moving: dict[Path, tuple[float, int]] = {}
@@ -450,9 +459,11 @@ class JobProgress:
             return
         self.last = now
         states = {p.folder: self._run(p, now) for p in running}
-        done = sum(
-            max(0, read_progress(p.folder)["steps"] - self.start[p.folder]) for p in self.todo
-        )
+        steps = {
+            p.folder: (states[p.folder] if p.folder in states else read_progress(p.folder))["steps"]
+            for p in self.todo
+        }
+        done = sum(max(0, steps[p.folder] - self.start[p.folder]) for p in self.todo)
         if done and self.job_first is None:
             self.job_first = (now, done)
         rate = None
@@ -461,11 +472,7 @@ class JobProgress:
         measured = now - self.job_first[0] if self.job_first else 0.0
         if rate and not self.projected and measured >= min(30.0, 2 * self.every):
             self.projected = True
-            self.say(
-                f"td3lab compare: projected total {duration(self.total / rate)} for "
-                f"{self.total:,} steps at the first measured {rate:,.0f} steps/s; ETA now "
-                f"{duration((self.total - done) / rate)}"
-            )
+            self.say(projection_line(done, self.total, rate))
         runs = [self._line(p, states[p.folder]) for p in running]
         if self.bar is not None:
             self.bar.n = min(done, self.total)
@@ -478,7 +485,7 @@ class JobProgress:
 
     @staticmethod
     def _line(p: Planned, s: dict[str, Any]) -> str:
-        total, rate = _total(p), s["steps_per_s"]
+        total, rate = p.total_steps, s["steps_per_s"]
         line = f"{p.label}: {s['steps']:,}/{total:,} steps"
         line += f", {rate:,.0f} steps/s" if rate else ", — steps/s"
         if s["eval"] is not None:
@@ -509,9 +516,12 @@ def job_line(done: int, total: int, rate: float | None) -> str:
     return f"{line}, ETA {duration(eta)}"
 
 
-def _total(p: Planned) -> int:
-    total = p.config.get("total_steps", 0)
-    return total if isinstance(total, int) else 0
+def projection_line(done: int, total: int, rate: float) -> str:
+    """Said once, at the job's first measured rate: how long the whole job will take."""
+    return (
+        f"td3lab compare: projected total {duration(total / rate)} for {total:,} steps at "
+        f"the first measured {rate:,.0f} steps/s; ETA now {duration((total - done) / rate)}"
+    )
 
 
 class Tally:

@@ -339,15 +339,20 @@ def validate(cfg: Config) -> None:
             raise UsageError(message)
 
 
+# Fewer evaluations per run than this, and the report's evaluation curves are points and
+# its late-phase measures are not taken (train and compare warn, the report says so).
+MIN_EVALUATIONS = 3
+
+
 def warnings_for(cfg: Config) -> list[str]:
     """Valid configs that will not give what a user most likely wants: one line each."""
     out = []
     evaluations = -(-cfg.total_steps // cfg.eval_every)  # every eval_every, and at the end
-    if cfg.eval_episodes > 0 and evaluations < 3:
+    if cfg.eval_episodes > 0 and evaluations < MIN_EVALUATIONS:
         out.append(
             f"eval_every {cfg.eval_every:,} and total_steps {cfg.total_steps:,} give "
             f"{evaluations} evaluation(s); the report's evaluation curves and stability "
-            "need at least 3"
+            f"need at least {MIN_EVALUATIONS}"
         )
     if cfg.learning_starts >= cfg.total_steps:
         out.append(

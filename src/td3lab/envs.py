@@ -95,13 +95,9 @@ def env_id_from_file(env_id: str, source: object, given: str | None = None) -> s
     return env_id
 
 
-def registered_spec(env_id: str) -> gym.envs.registration.EnvSpec | None:
-    """The registry's spec of an id, without importing anything (`module:` is not loaded:
-    the id is looked up as the module, once imported, would have registered it)."""
-    return gym.registry.get(env_id.rpartition(":")[2])
-
-
 def reward_threshold(env_id: str) -> float | None:
-    """The environment's own 'solved' threshold, when it registers one."""
-    spec = registered_spec(env_id)
+    """The environment's own 'solved' threshold, when it registers one, looked up in the
+    registry without importing anything (a `module:` part is not loaded: the id is looked
+    up as that module, once imported, would have registered it)."""
+    spec = gym.registry.get(env_id.rpartition(":")[2])
     return spec.reward_threshold if spec is not None else None

@@ -107,22 +107,22 @@ class CsvLog:
             self.fd = -1
 
 
+def _complete_lines(path: Path) -> list[bytes]:
+    """A CSV's lines that end in a newline (a kill can leave the last one cut short)."""
+    path = Path(path)
+    lines = path.read_bytes().splitlines(keepends=True) if path.exists() else []
+    return [line for line in lines if line.endswith(b"\n")]
+
+
 def complete_rows(path: Path) -> int:
     """Rows of a CSV that end in a newline, header excluded (0 for a missing file)."""
-    path = Path(path)
-    if not path.is_file():
-        return 0
-    return max(
-        0,
-        sum(1 for line in path.read_bytes().splitlines(keepends=True) if line.endswith(b"\n")) - 1,
-    )
+    return max(0, len(_complete_lines(path)) - 1)
 
 
 def truncate_rows(path: Path, header: list[str], rows: int) -> None:
     """Keep the header and the first `rows` complete rows: what a checkpoint had seen."""
     path = Path(path)
-    lines = path.read_bytes().splitlines(keepends=True) if path.exists() else []
-    lines = [line for line in lines if line.endswith(b"\n")]
+    lines = _complete_lines(path)
     if not lines:
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerow(header)

@@ -31,7 +31,6 @@ import argparse
 import contextlib
 import logging
 import os
-import re
 import shutil
 import signal
 import socket
@@ -60,7 +59,6 @@ from td3lab.report.format import duration
 RUN = "@RUN@"
 CONFIG = "@CONFIG@"
 CHECKPOINTS = "checkpoints"
-_CHECKPOINT = re.compile(r"^step-(\d+)\.safetensors$")
 
 POLL_S = 0.5  # driver: how often it takes what the tasks sent
 SCAN_S = 1.0  # task: how often it looks for a new checkpoint
@@ -142,7 +140,7 @@ def _skipped(rel: Path) -> bool:
 
 
 def _checkpoint_step(name: str) -> int | None:
-    m = _CHECKPOINT.match(name)
+    m = compare.CHECKPOINT_NAME.match(name)
     return int(m.group(1)) if m else None
 
 
@@ -736,7 +734,7 @@ class Sweep:
         self.last_progress = time.monotonic()
         self.start = {p.folder.name: compare.resume_step(p.folder) for p in todo}
         self.projected = False
-        self.total = sum(p.config.get("total_steps", 0) - self.start[p.folder.name] for p in todo)
+        self.total = sum(p.total_steps - self.start[p.folder.name] for p in todo)
 
     # ---------------------------------------------------------------- setup
     def _spec(self, p: Planned) -> dict[str, Any]:
@@ -891,11 +889,7 @@ class Sweep:
         rate = sum(st.progress.get("steps_per_s") or 0 for st in self.running.values()) or None
         if rate and not self.projected:
             self.projected = True
-            print(
-                f"td3lab compare: projected total {duration(self.total / rate)} for "
-                f"{self.total:,} steps at the first measured {rate:,.0f} steps/s",
-                flush=True,
-            )
+            print(compare.projection_line(done, self.total, rate), flush=True)
         print(compare.job_line(done, self.total, rate), flush=True)
         waiting = 0
         for st in sorted(self.running.values(), key=lambda s: s.p.label):

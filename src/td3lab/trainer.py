@@ -404,12 +404,8 @@ class Trainer:
         critic_opt, critic_groups = ckpt.optimizer_tensors("critic", agent.critic_optimizer)
         tensors |= actor_opt | critic_opt
         n = buf.size
+        tensors |= {f"buffer.{name}": getattr(buf, name)[:n] for name in BUFFER_FIELDS}
         tensors |= {
-            "buffer.obs": buf.obs[:n],
-            "buffer.actions": buf.actions[:n],
-            "buffer.rewards": buf.rewards[:n],
-            "buffer.next_obs": buf.next_obs[:n],
-            "buffer.terminated": buf.terminated[:n],
             "rng.torch": torch.get_rng_state(),
             "rng.agent": agent.generator.get_state(),
             "rng.buffer": buf.generator.get_state(),
@@ -484,9 +480,8 @@ class Trainer:
         try:
             check_state(self, state, t, path)
             ckpt.load_networks(agent, loaded, tuple(agent.networks()))
-            # The config's own settings: check_state found the file's equal to them.
-            for name, opt in (("actor", agent.actor_optimizer), ("critic", agent.critic_optimizer)):
-                ckpt.load_optimizer(opt, name, loaded, opt.state_dict()["param_groups"])
+            ckpt.load_optimizer(agent.actor_optimizer, "actor", loaded)
+            ckpt.load_optimizer(agent.critic_optimizer, "critic", loaded)
             n = t["buffer.obs"].shape[0]
             for name in BUFFER_FIELDS:
                 target = getattr(buf, name)
@@ -716,14 +711,13 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
                 need(g.get(key) == f[key], f"optimizer '{name}' {key} does not match this config")
 
     # Tensors: exactly the expected names, shapes and dtypes; finite where they must be.
-    n, k = counts["buffer_size"], None
+    # (The networks' shapes and dtypes are load_module's to check, as they load.)
+    n = counts["buffer_size"]
     obs_dim, act_dim = buf.obs.shape[1], agent.act_dim
     shapes = {
-        "buffer.obs": ((n, obs_dim), torch.float32),
-        "buffer.actions": ((n, act_dim), torch.float32),
-        "buffer.rewards": ((n,), torch.float32),
-        "buffer.next_obs": ((n, obs_dim), torch.float32),
-        "buffer.terminated": ((n,), torch.float32),
+        f"buffer.{name}": ((n, *getattr(buf, name).shape[1:]), getattr(buf, name).dtype)
+        for name in BUFFER_FIELDS
+    } | {
         "rng.torch": (tuple(torch.get_rng_state().shape), torch.uint8),
         "rng.agent": (tuple(agent.generator.get_state().shape), torch.uint8),
         "rng.buffer": (tuple(buf.generator.get_state().shape), torch.uint8),
@@ -770,15 +764,7 @@ def check_state(trainer: Trainer, state: Any, t: dict[str, torch.Tensor], path: 
     network_keys = set(ckpt.network_tensors(agent, tuple(agent.networks())))
     expected = set(shapes) | {"episode.actions"} | optimizer_keys | network_keys
     need(set(t) == expected, f"tensors {sorted(set(t) ^ expected)[:3]} are unexpected or missing")
-    for key, value in ckpt.network_tensors(agent, tuple(agent.networks())).items():
-        need(
-            t[key].shape == value.shape and t[key].dtype == value.dtype,
-            f"tensor {key} has shape {tuple(t[key].shape)} {t[key].dtype}, this network "
-            f"spec needs {tuple(value.shape)} {value.dtype}",
-        )
-    for key, value in t.items():
-        if value.is_floating_point():
-            need(bool(torch.isfinite(value).all()), f"{key} holds NaN or infinite values")
+    ckpt.check_finite(t, path)
     for key in ("buffer.actions", "episode.actions"):
         need(bool((t[key].abs() <= 1).all()), f"{key} holds actions outside [-1, 1]")
     terminated = t["buffer.terminated"]

@@ -7,7 +7,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from td3lab.config import PRESETS
+from td3lab.config import MIN_EVALUATIONS, PRESETS
 from td3lab.errors import UsageError
 from td3lab.logging import atomic_write_bytes, atomic_write_text
 from td3lab.report import figures
@@ -16,6 +16,7 @@ from td3lab.report.format import duration
 from td3lab.report.metrics import (
     EVAL_LAST,
     LAST_FRACTION,
+    MIN_SEEDS_FOR_CI,
     PAPER_ENV,
     PAPER_FIGURE,
     PAPER_TABLE2,
@@ -66,14 +67,6 @@ def _summary(s: Summary, n_seeds: int, fmt=_num) -> str:
         return "—"
     text = fmt(s.mean) if s.n == 1 or not math.isfinite(s.std) else f"{fmt(s.mean)} ± {fmt(s.std)}"
     return text if s.n == n_seeds else f"{text} (n={s.n})"
-
-
-# Fewer seeds than this give no interval: a percentile bootstrap of 2 values only ever
-# returns their min and max (or, for a probability of improvement, often exactly 0 or 1),
-# which reads as certainty. rliable's authors ask for intervals and enough runs to mean them.
-MIN_SEEDS_FOR_CI = 3
-# Fewer evaluations per run than this, and the report says its curves are points.
-MIN_EVALS = 3
 
 
 def _ci(point_lo_hi: tuple[float, float, float], n: int, fmt=_num) -> str:
@@ -133,7 +126,7 @@ def analyse(
                 "only: read its numbers as indicative"
             )
         fewest = min(r.evals["step"].size for r in g.runs)
-        if fewest < MIN_EVALS:
+        if fewest < MIN_EVALUATIONS:
             warnings.append(
                 f"{g.label}: a run has {fewest} evaluation(s); its evaluation curves are "
                 "points, and the late-phase std and stability word are not measured "

@@ -13,7 +13,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from td3lab import stats
-from td3lab.report.metrics import PAPER_FIGURE, GroupMetrics
+from td3lab.report.metrics import MIN_SEEDS_FOR_CI, PAPER_FIGURE, GroupMetrics
 
 DPI = 100
 
@@ -57,14 +57,10 @@ def _marker(n: int) -> dict:
     return {"marker": "o", "ms": 4} if n <= FEW_POINTS else {}
 
 
-# Fewer seeds than this get no band: the report's tables give no interval either.
-MIN_SEEDS_FOR_BAND = 3
-
-
 def _band(ax, x: np.ndarray, ys: np.ndarray, color, label: str, reps: int) -> None:
     mean, lo, hi = stats.bootstrap_mean_band(ys, reps)
     ax.plot(x, mean, color=color, lw=2, label=label, **_marker(x.size))
-    if ys.shape[0] >= MIN_SEEDS_FOR_BAND:
+    if ys.shape[0] >= MIN_SEEDS_FOR_CI:
         if x.size == 1:  # a band of one point: an error bar
             yerr = np.clip([mean - lo, hi - mean], 0, None)
             ax.errorbar(x, mean, yerr=yerr, color=color, capsize=4, lw=1)
@@ -91,7 +87,7 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
         smooth = np.asarray([m.smoothed[:n] for m in with_episodes])
         sigma = np.asarray([r.episodes["exploration_sigma"][:n] for r in runs]).mean(axis=0)
         many = len(runs) > 1
-        band = len(runs) >= MIN_SEEDS_FOR_BAND
+        band = len(runs) >= MIN_SEEDS_FOR_CI
         ax.plot(
             episodes,
             raw.mean(axis=0),

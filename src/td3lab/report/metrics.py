@@ -33,6 +33,11 @@ PAPER_TABLE2 = {
 PAPER_FIGURE = {"ddpg": 2, "td3-1c": 3, "td3-3c": 4, "td3-new-layers": 5}
 
 NAN = float("nan")
+# Fewer seeds than this give no interval, in tables or figures: a percentile bootstrap of
+# 2 values only ever returns their min and max (or, for a probability of improvement,
+# often exactly 0 or 1), which reads as certainty. rliable's authors ask for intervals and
+# enough runs to mean them.
+MIN_SEEDS_FOR_CI = 3
 
 
 def env_threshold(env_id: str) -> float | None:
