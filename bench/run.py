@@ -43,8 +43,8 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
-from td3lab import allocator
-from td3lab.logging import atomic_write_text
+from td3lab.runfolder.files import atomic_write_text
+from td3lab.train import allocator
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -61,16 +61,17 @@ def mode_name(precision: str, compiled: bool) -> str:
 
 
 def all_modes() -> list[tuple[str, bool]]:
-    from td3lab.agent import speed_modes
+    """Every (precision, compile) mode td3lab offers."""
+    from td3lab.config import PRECISIONS
 
-    return speed_modes()
+    return [(p, c) for p in PRECISIONS if p != "auto" for c in (False, True)]
 
 
 def default_mode(device: str = "cpu") -> tuple[str, bool]:
     """The default config's mode on this machine (precision `auto` resolved)."""
     import torch
 
-    from td3lab.agent import resolve_precision
+    from td3lab.algo.fast import resolve_precision
     from td3lab.config import Config
 
     cfg = Config()
@@ -219,11 +220,13 @@ def worker_matmul(a: argparse.Namespace) -> dict[str, Any]:
 def worker_update(a: argparse.Namespace) -> dict[str, Any]:
     import torch
 
-    from td3lab.agent import TD3Agent
-    from td3lab.buffer import ReplayBuffer
+    from td3lab.algo import fast
+    from td3lab.algo.agent import TD3Agent
     from td3lab.config import resolve
+    from td3lab.train.buffer import ReplayBuffer
 
     device = torch.device(a.device)
+    fast.prepare_process(device)  # as the trainer does
     sets = [f"precision='{a.precision}'", f"compile={a.compile}", f"device='{a.device}'"]
     cfg = resolve(algo=a.preset, sets=sets)
     torch.manual_seed(0)
@@ -392,7 +395,7 @@ def worker_rss(a: argparse.Namespace) -> dict[str, Any]:
     import torch
 
     from td3lab.config import resolve
-    from td3lab.trainer import Trainer
+    from td3lab.train.loop import Trainer
 
     steps = 300 if a.quick else 1000
     sets = ["learning_starts=0", "eval_episodes=1", f"eval_every={steps}", "log_every=100"]

@@ -18,6 +18,17 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 
 ROOT = Path(__file__).resolve().parents[1]
 
+
+def pytest_configure(config: pytest.Config) -> None:
+    # What a trainer sets for its process (denormals flushed), for the agents that tests
+    # build directly too, so that none computes differently for running after a trainer.
+    import torch
+
+    from td3lab.algo import fast
+
+    fast.prepare_process(torch.device("cpu"))
+
+
 # A tiny run: small networks and short phases, so that a real run takes seconds.
 SMALL = [
     "--set",
@@ -42,6 +53,14 @@ PENDULUM_SMALL = [
     "eval_every=5000",
     "eval_episodes=5",
 ]
+
+
+def speed_modes() -> list[tuple[str, bool]]:
+    """Every (precision, compile) mode td3lab offers (`auto` resolves to one of them)."""
+    from td3lab.config import PRECISIONS
+
+    precisions = [p for p in PRECISIONS if p != "auto"]
+    return [(precision, compiled) for precision in precisions for compiled in (False, True)]
 
 
 def evals(out: Path) -> list[float]:

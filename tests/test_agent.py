@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from td3lab.agent import TD3Agent, soft_update
-from td3lab.buffer import Batch, ReplayBuffer
+from td3lab.algo.agent import TD3Agent
+from td3lab.algo.td3 import Batch, soft_update, td_target
 from td3lab.config import resolve
+from td3lab.train.buffer import ReplayBuffer
 
 OBS, ACT, B = 5, 2, 16
 
@@ -30,6 +31,13 @@ def batch(seed=0, terminated=None):
     )
 
 
+@torch.no_grad()
+def td_target_of(agent, b):
+    """The TD target y of the agent's target networks, with its smoothing noise, in float32."""
+    noise = agent.smoothing_noise(b.obs.shape[0])
+    return td_target(agent.nets, agent.cfg, b.rewards, b.next_obs, b.terminated, noise)
+
+
 def params(module):
     return [p.detach().clone() for p in module.parameters()]
 
@@ -46,7 +54,7 @@ def test_target_is_min_over_all_critics(n):
         for w in agent.critics_target.net.weights:
             w.add_(torch.randn_like(w))
     b = batch()
-    y = agent.target(b.rewards, b.next_obs, b.terminated)
+    y = td_target_of(agent, b)
     next_a = agent.actor_target(b.next_obs)
     x = torch.cat([b.next_obs, next_a], -1)
     per_critic = torch.stack(
@@ -72,7 +80,7 @@ def test_terminated_stops_bootstrap_truncated_does_not():
     term = torch.zeros(B)
     term[: B // 2] = 1.0
     b = batch(terminated=term)
-    y = agent.target(b.rewards, b.next_obs, b.terminated)
+    y = td_target_of(agent, b)
     torch.testing.assert_close(y[: B // 2], b.rewards[: B // 2])
     assert not torch.allclose(y[B // 2 :], b.rewards[B // 2 :])
 
@@ -100,7 +108,7 @@ def test_target_smoothing_noise_is_clipped():
         return orig(obs, act)
 
     agent.critics_target.forward = spy
-    agent.target(b.rewards, b.next_obs, b.terminated)
+    td_target_of(agent, b)
     diff = seen[0] - mu
     assert diff.abs().max() <= 0.1 + 1e-6
     assert diff.abs().max() > 0.05  # the noise is really there (σ ≫ clip)
@@ -161,7 +169,7 @@ def test_batch_norm_statistics_move_only_in_train_mode():
     before = {k: bn_stats(m) for k, m in agent.networks().items()}
     agent.act(b.obs)
     agent.q_values(b.obs, b.actions)
-    agent.target(b.rewards, b.next_obs, b.terminated)
+    td_target_of(agent, b)
     for k, m in agent.networks().items():
         for x, y in zip(before[k], bn_stats(m), strict=True):
             assert torch.equal(x, y), f"{k} statistics moved outside training"

@@ -10,7 +10,7 @@ import pytest
 import torch
 from conftest import ROOT
 
-from td3lab.agent import compiler_missing
+from td3lab.algo.fast import compiler_missing
 
 COMPILER = compiler_missing(torch.device("cpu")) is None
 

@@ -14,9 +14,11 @@ from conftest import RESUME_TRAIN as TRAIN
 from conftest import run_cli
 from safetensors.torch import load_file
 
-from td3lab import checkpoint as ckpt
 from td3lab.config import resolve
-from td3lab.trainer import Trainer
+from td3lab.runfolder import checkpoint as ckpt
+from td3lab.runfolder import layout
+from td3lab.train.loop import Trainer
+from td3lab.train.policies import load_agent, policy_file
 
 
 def rows(path):
@@ -28,8 +30,8 @@ def rows(path):
 
 
 def final_actor(run):
-    last = ckpt.list_checkpoints(run)[-1]
-    return {k: v for k, v in load_file(last).items() if k.startswith("net.actor.")}
+    last = layout.list_checkpoints(run)[-1]
+    return {k: v for k, v in load_file(last).items() if k.startswith("agent/actor/")}
 
 
 def assert_same_run(a, b):
@@ -71,7 +73,7 @@ def test_sigkill_then_resume_is_exact(tmp_path, reference, kill_after):
     wait_for_step(out, proc, kill_after)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert ckpt.list_checkpoints(out), "no checkpoint before the kill"
+    assert layout.list_checkpoints(out), "no checkpoint before the kill"
     status_before = (out / "run.json").read_text()
     assert '"finished"' not in status_before
     r = run_cli("train", "--resume", str(out))
@@ -82,7 +84,7 @@ def test_sigkill_then_resume_is_exact(tmp_path, reference, kill_after):
 
 KILL_IN_WRITE = """
 import os, signal, sys
-import td3lab.logging as lg
+import td3lab.runfolder.files as lg
 real = os.replace
 def replace(src, dst):
     if str(dst).endswith("step-000000990.safetensors"):
@@ -122,7 +124,7 @@ def test_sigterm_checkpoints_then_resumes_exactly(tmp_path, reference):
     assert proc.returncode == 128 + signal.SIGTERM, proc.stderr.read().decode()
     status = (out / "run.json").read_text()
     assert '"interrupted"' in status
-    step = int(ckpt.list_checkpoints(out)[-1].name[5:14])
+    step = int(layout.list_checkpoints(out)[-1].name[5:14])
     assert step > 900 and step % 330 != 0  # written at the signal, mid-episode
     r = run_cli("train", "--resume", str(out))
     assert r.returncode == 0, r.stderr
@@ -130,7 +132,7 @@ def test_sigterm_checkpoints_then_resumes_exactly(tmp_path, reference):
 
 
 def test_keeps_last_k_checkpoints(reference):
-    names = [p.name for p in ckpt.list_checkpoints(reference)]
+    names = [p.name for p in layout.list_checkpoints(reference)]
     assert names == [
         "step-000001650.safetensors",
         "step-000001980.safetensors",
@@ -142,7 +144,7 @@ def test_best_checkpoint_is_the_best_evaluation(reference):
     with open(reference / "evals.csv") as f:
         evals = list(csv.DictReader(f))
     best = max(evals, key=lambda r: float(r["return_mean"]))
-    loaded = ckpt.read(reference / ckpt.BEST_FILE)
+    loaded = ckpt.read(reference / layout.BEST)
     info = loaded.json("info")
     assert info["step"] == int(best["step"])
     assert info["return_mean"] == float(best["return_mean"])
@@ -160,7 +162,7 @@ def test_save_load_gives_identical_actions(tmp_path):
     obs = torch.randn(64, 3)
     expected = t.agent.act(obs)
     for which in ("last", "best"):
-        _, agent, _ = ckpt.load_agent(ckpt.resolve_checkpoint(tmp_path / "run", which))
+        _, agent, _ = load_agent(policy_file(tmp_path / "run", which))
         if which == "last":
             assert torch.equal(agent.act(obs), expected)
             assert torch.equal(agent.q_values(obs, expected), t.agent.q_values(obs, expected))
@@ -174,7 +176,7 @@ def test_resume_without_checkpoint_starts_over(tmp_path, reference):
     wait_for_step(out, proc, 200)  # first checkpoint is at step 330
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    if ckpt.list_checkpoints(out):
+    if layout.list_checkpoints(out):
         pytest.skip("the run reached its first checkpoint before the kill")
     r = run_cli("train", "--resume", str(out))
     assert r.returncode == 0, r.stderr
@@ -194,7 +196,7 @@ with open("{path}", "wb") as f:
 
 
 def corrupt_variants(run, tmp_path):
-    good = ckpt.list_checkpoints(run)[-1].read_bytes()
+    good = layout.list_checkpoints(run)[-1].read_bytes()
     marker = tmp_path / "pwned"
     variants = {}
     mal = tmp_path / "malicious.safetensors"
@@ -255,14 +257,14 @@ def test_checkpoint_of_another_network_spec(tmp_path, reference):
     import shutil
 
     shutil.copytree(reference, run)
-    other = ckpt.list_checkpoints(tmp_path / "other")[-1]
+    other = layout.list_checkpoints(tmp_path / "other")[-1]
     shutil.copy(other, run / "checkpoints" / "step-000009999.safetensors")
     r = run_cli("train", "--resume", str(run))
     assert r.returncode == 2 and "different config" in r.stderr
     # wrong shapes inside a file that claims the right config
-    loaded = ckpt.read(ckpt.list_checkpoints(reference)[-1])
+    loaded = ckpt.read(layout.list_checkpoints(reference)[-1])
     tensors = dict(loaded.tensors)
-    tensors["net.actor.net.weights.0"] = torch.zeros(1, 3, 7)
+    tensors["agent/actor/net.weights.0"] = torch.zeros(1, 3, 7)
     bad = tmp_path / "shapes.safetensors"
     ckpt.write(bad, tensors, loaded.metadata)
     r = run_cli("eval", str(reference), "--checkpoint", str(bad), "--episodes", "1")
@@ -277,10 +279,10 @@ def test_checkpoint_asking_for_another_optimizer(tmp_path, reference):
 
     run = tmp_path / "run"
     shutil.copytree(reference, run)
-    loaded = ckpt.read(ckpt.list_checkpoints(reference)[-1])
+    loaded = ckpt.read(layout.list_checkpoints(reference)[-1])
     metadata = dict(loaded.metadata)
     state = json.loads(metadata["state"])
-    state["optimizer_groups"]["critic"][0]["amsgrad"] = True
+    state["agent"]["critic_optimizer"]["param_groups"][0]["amsgrad"] = True
     metadata["state"] = json.dumps(state)
     ckpt.write(run / "checkpoints" / "step-000009999.safetensors", dict(loaded.tensors), metadata)
     (run / "run.json").write_text((run / "run.json").read_text().replace("finished", "running"))
@@ -315,7 +317,7 @@ def test_exported_policy_loads_with_the_documented_snippet(tmp_path):
         exec(snippet, scope)  # the README's code, as a user would paste it
     finally:
         os.chdir(cwd)
-    _, agent, _ = ckpt.load_agent(ckpt.resolve_checkpoint(run, "last"))
+    _, agent, _ = load_agent(policy_file(run, "last"))
     obs = torch.randn(32, 3)
     expected = agent.act(obs) * 2.0  # Pendulum's action bounds are ±2
     torch.testing.assert_close(scope["act"](obs), expected, rtol=1e-5, atol=1e-5)
@@ -409,8 +411,8 @@ def test_bipedal_walker_resumes_exactly_mid_episode(tmp_path):
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    latest = load_file(ckpt.list_checkpoints(out)[-1])
-    assert latest["episode.actions"].shape[0] > 0  # the kill left an episode half done
+    latest = load_file(layout.list_checkpoints(out)[-1])
+    assert latest["episode/actions"].shape[0] > 0  # the kill left an episode half done
     r = run_cli("train", "--resume", str(out))
     assert r.returncode == 0, r.stderr
     assert "did not replay" not in r.stderr

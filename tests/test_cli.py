@@ -5,7 +5,7 @@ import pytest
 from conftest import SMALL, run_cli
 
 from td3lab.config import PRESETS
-from td3lab.logging import EPISODES_HEADER, EVALS_HEADER, TRAIN_HEADER
+from td3lab.runfolder.layout import LOGS
 
 
 def header(path):
@@ -38,9 +38,9 @@ def test_every_preset_trains_on_bipedal_walker(tmp_path, preset):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["algo"] == preset and cfg["total_steps"] == 300
     assert cfg["network"]["hidden"] == [32, 32]
-    assert header(out / "episodes.csv") == EPISODES_HEADER
-    assert header(out / "evals.csv") == EVALS_HEADER
-    assert header(out / "train.csv") == TRAIN_HEADER
+    assert header(out / "episodes.csv") == LOGS["episodes"]
+    assert header(out / "evals.csv") == LOGS["evals"]
+    assert header(out / "train.csv") == LOGS["train"]
     with open(out / "evals.csv") as f:
         evals = list(csv.DictReader(f))
     assert [int(e["step"]) for e in evals] == [150, 300]
@@ -123,7 +123,7 @@ def test_unknown_command_is_one_line():
 
 @pytest.mark.parametrize("setting", ["", "0"])
 def test_train_runs_with_jemalloc_unless_told_not_to(tmp_path, monkeypatch, setting):
-    from td3lab.allocator import find_jemalloc
+    from td3lab.train.allocator import find_jemalloc
 
     monkeypatch.setenv("TD3LAB_JEMALLOC", setting)
     found = find_jemalloc()
@@ -137,7 +137,7 @@ def test_train_runs_with_jemalloc_unless_told_not_to(tmp_path, monkeypatch, sett
 
 
 def test_jemalloc_setting_names_a_library(tmp_path, monkeypatch):
-    from td3lab.allocator import find_jemalloc, preload_env
+    from td3lab.train.allocator import find_jemalloc, preload_env
 
     lib = tmp_path / "libjemalloc.so"
     monkeypatch.setenv("TD3LAB_JEMALLOC", str(lib))

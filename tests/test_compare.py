@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from td3lab import compare
 from td3lab.cli import main
 from td3lab.report.runs import group_runs, load_run
+from td3lab.runfolder import layout
+from td3lab.sweep import plan as compare
 
 # A stand-in for `td3lab train` that writes config.json and run.json the way the trainer
 # does, records how it was called, and fails on request: the scheduling tests then take
@@ -208,8 +209,8 @@ def test_existing_run_with_another_config_is_refused(fake: Path, tmp_path: Path,
 def test_second_compare_on_the_same_folder_is_refused(fake: Path, tmp_path: Path, capsys) -> None:
     fcntl = pytest.importorskip("fcntl")
     out = tmp_path / "cmp"
-    (out / "logs").mkdir(parents=True)
-    with open(out / "logs" / "compare.lock", "w") as held:
+    layout.sweep_logs(out).mkdir(parents=True)
+    with open(layout.sweep_logs(out) / layout.SWEEP_LOCK, "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         assert run_compare(out) == 2
     assert "another td3lab compare is running" in capsys.readouterr().err

@@ -2,8 +2,9 @@ import dataclasses
 
 import pytest
 
-from td3lab.config import PRESETS, Config, exploration_sigma, parse_set, resolve
+from td3lab.config import PRESETS, Config, parse_set, resolve
 from td3lab.errors import UsageError
+from td3lab.train.exploration import exploration_sigma
 
 SHARED = dict(
     actor_lr=1e-3,

@@ -4,7 +4,7 @@ import torch
 from conftest import SMALL, run_cli
 
 from td3lab.config import resolve
-from td3lab.trainer import Trainer
+from td3lab.train.loop import Trainer
 
 
 def rows(path):
@@ -80,16 +80,15 @@ def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch):
     ]
     ahead = []
     original = Trainer._can_collect_ahead
-
-    def counted(self):
-        allowed = original(self)
-        ahead.append(allowed)
-        return allowed
-
-    monkeypatch.setattr(Trainer, "_can_collect_ahead", counted)
     runs = []
     for in_order in (True, False):
-        monkeypatch.setattr(Trainer, "collect_ahead", not in_order)
+
+        def counted(self, in_order=in_order):
+            allowed = not in_order and original(self)  # in order: never collect ahead
+            ahead.append(allowed)
+            return allowed
+
+        monkeypatch.setattr(Trainer, "_can_collect_ahead", counted)
         cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=4, total_steps=1001, sets=sets)
         out = tmp_path / str(in_order)
         t = Trainer(cfg, out, progress=False)

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from td3lab.config import resolve
-from td3lab.envs import ActionScaler, episode_seed, make_env
 from td3lab.errors import UsageError
-from td3lab.trainer import Trainer
+from td3lab.train.envs import ActionScaler, episode_seed, make_env
+from td3lab.train.loop import Trainer
 
 ENVS = [
     "BipedalWalker-v3",
@@ -65,7 +65,7 @@ def test_episode_seeds_differ_by_stream_and_index():
 
 
 def test_solved_rule_is_mean_over_100_consecutive_episodes():
-    from td3lab.evaluation import is_solved
+    from td3lab.train.evaluation import is_solved
 
     assert is_solved(np.full(99, 400.0), 300) is None  # too few to judge
     assert is_solved(np.full(100, 300.0), 300) is True

@@ -16,7 +16,8 @@ from conftest import RESUME_TRAIN as TRAIN
 from conftest import ROOT, run_cli
 from test_checkpoint import assert_same_run
 
-from td3lab import checkpoint as ckpt
+from td3lab.runfolder import checkpoint as ckpt
+from td3lab.runfolder import layout
 
 
 def copy_run(reference, dest):
@@ -85,7 +86,7 @@ def test_a_file_naming_a_module_imports_nothing(tmp_path, reference):
         cfg["env_id"] = evil_id
 
     crafted = tmp_path / "crafted.safetensors"
-    rewrite(reference / ckpt.BEST_FILE, config=env, dest=crafted)
+    rewrite(reference / layout.BEST, config=env, dest=crafted)
     for command in (
         ["eval", str(crafted), "--episodes", "1"],
         ["record", str(crafted), "--out", str(tmp_path / "a.gif"), "--max-frames", "2"],
@@ -117,25 +118,31 @@ def test_a_file_naming_a_module_imports_nothing(tmp_path, reference):
 # ------------------------------------------------------------------ 2: rewritten state
 
 STATE_EDITS = {
-    "csv_rows zero": lambda s: s["csv_rows"].update(episodes=0),
-    "csv_rows negative": lambda s: s["csv_rows"].update(episodes=-5, evals=-1, train=-1),
-    "step negative": lambda s: s.update(step=-5),
-    "step huge": lambda s: s.update(step=10**9),
-    "step a string": lambda s: s.update(step="x"),
-    "buffer_pos huge": lambda s: s.update(buffer_pos=10**9),
-    "updates off by one": lambda s: s.update(updates=s["updates"] - 1),
-    "evaluations": lambda s: s.update(evaluations=s["evaluations"] + 1),
-    "best_eval NaN": lambda s: s.update(best_eval=[float("nan"), s["best_eval"][1]]),
-    "numpy rng": lambda s: s["numpy_rng"].update(bit_generator="MT19937"),
-    "learning rate": lambda s: s["optimizer_groups"]["actor"][0].update(lr=5.0),
+    "csv_rows zero": lambda s: s["loop"]["csv_rows"].update(episodes=0),
+    "csv_rows negative": lambda s: s["loop"]["csv_rows"].update(episodes=-5, evals=-1, train=-1),
+    "step negative": lambda s: s["loop"].update(step=-5),
+    "step huge": lambda s: s["loop"].update(step=10**9),
+    "step a string": lambda s: s["loop"].update(step="x"),
+    "buffer pos huge": lambda s: s["buffer"].update(pos=10**9),
+    "updates off by one": lambda s: s["agent"].update(updates=s["agent"]["updates"] - 1),
+    "evaluations": lambda s: s["loop"].update(evaluations=s["loop"]["evaluations"] + 1),
+    "best_eval NaN": lambda s: s["loop"].update(
+        best_eval=[float("nan"), s["loop"]["best_eval"][1]]
+    ),
+    "numpy rng": lambda s: s["exploration"]["rng"].update(bit_generator="MT19937"),
+    "learning rate": lambda s: s["agent"]["actor_optimizer"]["param_groups"][0].update(lr=5.0),
+    "statistics counts": lambda s: s["agent"]["stats"].update(
+        n_critic=s["agent"]["stats"]["n_critic"] + 1
+    ),
     "extra key": lambda s: s.update(evil=1),
+    "extra part key": lambda s: s["buffer"].update(evil=1),
 }
 
 
 @pytest.mark.parametrize("edit", STATE_EDITS, ids=list(STATE_EDITS))
 def test_rewritten_state_is_refused_before_any_file_changes(tmp_path, reference, edit):
     run = copy_run(reference, tmp_path / "run")
-    rewrite(ckpt.list_checkpoints(run)[-1], state=STATE_EDITS[edit])
+    rewrite(layout.list_checkpoints(run)[-1], state=STATE_EDITS[edit])
     before = snapshot(run)
     err = one_line_error(run_cli("train", "--resume", str(run)))
     assert "step-000002000.safetensors" in err
@@ -145,7 +152,7 @@ def test_rewritten_state_is_refused_before_any_file_changes(tmp_path, reference,
 def test_csv_rows_beyond_the_files_are_refused_before_truncating_any(tmp_path, reference):
     run = copy_run(reference, tmp_path / "run")
     # Keep only the first checkpoint, then cut train.csv short: the last CSV checked.
-    for path in ckpt.list_checkpoints(run)[1:]:
+    for path in layout.list_checkpoints(run)[1:]:
         path.unlink()
     lines = (run / "train.csv").read_bytes().splitlines(keepends=True)
     (run / "train.csv").write_bytes(b"".join(lines[:2]))
@@ -168,9 +175,9 @@ def tensor_offset(path, name):
 
 def test_flipped_bytes_fall_back_to_the_previous_checkpoint(tmp_path, reference):
     run = copy_run(reference, tmp_path / "run")
-    latest = ckpt.list_checkpoints(run)[-1]
+    latest = layout.list_checkpoints(run)[-1]
     data = bytearray(latest.read_bytes())
-    at = tensor_offset(latest, "net.actor_target.net.weights.0")
+    at = tensor_offset(latest, "agent/actor_target/net.weights.0")
     data[at : at + 64] = b"\xff" * 64  # NaN floats in the target actor
     latest.write_bytes(bytes(data))
 
@@ -186,7 +193,7 @@ def test_flipped_bytes_fall_back_to_the_previous_checkpoint(tmp_path, reference)
 
 def test_a_damaged_only_checkpoint_is_refused_by_name(tmp_path, reference):
     run = copy_run(reference, tmp_path / "run")
-    *older, latest = ckpt.list_checkpoints(run)
+    *older, latest = layout.list_checkpoints(run)
     for path in older:
         path.unlink()
     latest.write_bytes(latest.read_bytes()[:-1000])  # cut short
@@ -198,21 +205,23 @@ def test_a_damaged_only_checkpoint_is_refused_by_name(tmp_path, reference):
 
 def test_non_finite_tensors_with_a_valid_hash_are_refused(tmp_path, reference):
     def nan_actor(t):
-        t["net.actor.net.weights.0"] = torch.full_like(t["net.actor.net.weights.0"], float("nan"))
+        # agent/actor/... in a checkpoint, actor/... in a best-policy file
+        (key,) = [k for k in t if k.endswith("actor/net.weights.0") and "target" not in k]
+        t[key] = torch.full_like(t[key], float("nan"))
 
     run = copy_run(reference, tmp_path / "run")
-    rewrite(ckpt.list_checkpoints(run)[-1], tensors=nan_actor)
+    rewrite(layout.list_checkpoints(run)[-1], tensors=nan_actor)
     before = snapshot(run)
     err = one_line_error(run_cli("train", "--resume", str(run)))
     assert "NaN" in err
     assert snapshot(run) == before
     crafted = tmp_path / "best.safetensors"
-    rewrite(reference / ckpt.BEST_FILE, tensors=nan_actor, dest=crafted)
+    rewrite(reference / layout.BEST, tensors=nan_actor, dest=crafted)
     assert "NaN" in one_line_error(run_cli("eval", str(crafted), "--episodes", "1"))
 
 
 def test_a_file_of_the_earlier_format_is_refused_with_its_name(tmp_path, reference):
-    loaded = ckpt.read(reference / ckpt.BEST_FILE)
+    loaded = ckpt.read(reference / layout.BEST)
     old = tmp_path / "old.safetensors"
     ckpt.write(old, dict(loaded.tensors), {**loaded.metadata, "format": "td3lab-policy-1"})
     err = one_line_error(run_cli("eval", str(old), "--episodes", "1"))
@@ -223,7 +232,7 @@ def test_a_file_of_the_earlier_format_is_refused_with_its_name(tmp_path, referen
 
 KILL_AFTER_FINAL = """
 import os, signal, sys
-import td3lab.logging as lg
+import td3lab.runfolder.files as lg
 real = os.replace
 def replace(src, dst):
     real(src, dst)
@@ -246,7 +255,7 @@ def test_kill_after_the_final_checkpoint_is_completed_by_compare(tmp_path, refer
     )
     assert r.returncode == -signal.SIGKILL, r.stderr
     assert json.loads((run / "run.json").read_text())["status"] == "running"
-    assert len(ckpt.list_checkpoints(run)) == 4  # keep_checkpoints 3, killed before pruning
+    assert len(layout.list_checkpoints(run)) == 4  # keep_checkpoints 3, killed before pruning
     compare = ["compare", "--algos", "td3", "--seeds", "5", "--env", "Pendulum-v1"]
     compare += ["--total-steps", "2000", "--out", str(out)]
     compare += [a for s in SETS for a in ("--set", s)]
@@ -255,7 +264,7 @@ def test_kill_after_the_final_checkpoint_is_completed_by_compare(tmp_path, refer
     assert "1 trained" in r.stdout and "0 failed" in r.stdout, r.stdout
     status = json.loads((run / "run.json").read_text())
     assert status["status"] == "finished" and status["steps_done"] == 2000
-    assert len(ckpt.list_checkpoints(run)) == 3
+    assert len(layout.list_checkpoints(run)) == 3
     assert_same_run(reference, run)
     r = run_cli(*compare)
     assert r.returncode == 0 and "already finished" in r.stdout, r.stdout
@@ -359,7 +368,7 @@ import errno, sys
 where = sys.argv.pop(1)
 ENOSPC = OSError(errno.ENOSPC, "No space left on device")
 if where == "checkpoint":
-    import td3lab.checkpoint as ck
+    import td3lab.runfolder.checkpoint as ck
     real = ck.save_file
     def save_file(tensors, path, metadata):
         if "step-000000990" in path:  # what safetensors raises on a full disk
@@ -367,7 +376,7 @@ if where == "checkpoint":
         real(tensors, path, metadata)
     ck.save_file = save_file
 elif where == "csv":
-    import td3lab.logging as lg
+    import td3lab.runfolder.files as lg
     real = lg.CsvLog._write_line
     def write_line(self, values):
         if self.path.name == "episodes.csv" and self.rows == 6:  # step 1400's episode
@@ -415,17 +424,18 @@ def test_a_full_disk_is_one_line_and_the_run_resumes_exactly(tmp_path, reference
 def test_every_status_of_run_json_is_documented():
     import re
 
-    written = set(
-        re.findall(r'write_status\("(\w+)"', (ROOT / "src/td3lab/trainer.py").read_text())
-    )
-    assert {"running", "finished", "interrupted", "failed"} <= written
+    from td3lab.runfolder.layout import STATUSES
+
+    loop = (ROOT / "src/td3lab/train/loop.py").read_text()
+    written = set(re.findall(r'write_status\("(\w+)"', loop))
+    assert written == set(STATUSES) == {"running", "finished", "interrupted", "failed"}
     doc = (ROOT / "docs" / "run-folder.md").read_text()
     for status in written:
         assert f"`{status}`" in doc, status
 
 
 def test_checkpoint_hash_covers_tensors_and_metadata(tmp_path, reference):
-    loaded = ckpt.read(reference / ckpt.BEST_FILE)
+    loaded = ckpt.read(reference / layout.BEST)
     digest = loaded.metadata[ckpt.HASH_KEY]
     assert ckpt.content_hash(loaded.tensors, loaded.metadata) == digest
     info = {**loaded.metadata, "info": json.dumps({"step": 1, "return_mean": 1e9})}

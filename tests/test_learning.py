@@ -5,7 +5,7 @@ import csv
 from conftest import PENDULUM_SMALL, evals
 
 from td3lab.config import resolve
-from td3lab.trainer import Trainer
+from td3lab.train.loop import Trainer
 
 
 def test_td3_learns_pendulum_within_15000_steps(tmp_path):

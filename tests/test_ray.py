@@ -249,8 +249,7 @@ def test_options_of_the_other_backend_are_refused(tmp_path, capsys, extra, messa
 def test_files_are_written_in_an_order_that_keeps_the_folder_resumable(
     tmp_path, monkeypatch
 ) -> None:
-    pytest.importorskip("ray")
-    from td3lab import ray_backend
+    from td3lab.runfolder import transfer
 
     folder = tmp_path / "run"
     (folder / "checkpoints").mkdir(parents=True)
@@ -259,9 +258,9 @@ def test_files_are_written_in_an_order_that_keeps_the_folder_resumable(
     (folder / "checkpoints" / ".step-000001500.safetensors.abc.tmp").write_bytes(b"partial")
     (folder / ".lock").write_text("")
     written: list[str] = []
-    real = ray_backend.atomic_write_bytes
+    real = transfer.atomic_write_bytes
     monkeypatch.setattr(
-        ray_backend,
+        transfer,
         "atomic_write_bytes",
         lambda path, data: (written.append(Path(path).relative_to(folder).as_posix()),
                             real(path, data)),
@@ -273,18 +272,18 @@ def test_files_are_written_in_an_order_that_keeps_the_folder_resumable(
         "tb/events.out.tfevents.1": b"tb",
     }
     kept = ["step-000001000.safetensors", "step-000001500.safetensors"]
-    ray_backend.write_files(folder, files, kept)
+    transfer.write_files(folder, files, kept)
     # The CSVs and the rest, then the checkpoint, then run.json; the old checkpoint goes.
     assert written[-2:] == ["checkpoints/step-000001500.safetensors", "run.json"]
     assert set(written[:2]) == {"episodes.csv", "tb/events.out.tfevents.1"}
-    assert ray_backend._checkpoints(folder) == kept
+    assert transfer.checkpoint_names(folder) == kept
     # What a retried task receives: the newest checkpoint and the rest, no lock, no temporary.
-    snapshot = ray_backend.folder_snapshot(folder)
+    snapshot = transfer.folder_snapshot(folder)
     assert sorted(snapshot) == ["checkpoints/step-000001500.safetensors", "episodes.csv",
                                 "run.json", "tb/events.out.tfevents.1"]  # fmt: skip
     for bad in ("../escape", "/etc/passwd", "a/../../b"):
         with pytest.raises(ValueError):
-            ray_backend.write_files(folder, {bad: b"x"}, None)
+            transfer.write_files(folder, {bad: b"x"}, None)
     assert not (tmp_path / "escape").exists()
 
 

@@ -11,12 +11,12 @@ import torch
 from conftest import ROOT
 from PIL import Image
 
-from td3lab.agent import TD3Agent
+from td3lab.algo.agent import TD3Agent
 from td3lab.config import resolve
-from td3lab.envs import episode_seed, make_env
 from td3lab.errors import UsageError
-from td3lab.evaluation import evaluate
-from td3lab.record import RECORD_STREAM, record_video
+from td3lab.train.envs import RECORD_STREAM, episode_seed, make_env
+from td3lab.train.evaluation import evaluate
+from td3lab.train.record import record_video
 
 # Pendulum-v1: 500x500 at 30 fps, every episode 200 steps (time limit).
 # BipedalWalker-v3: 600x400 at 50 fps; the untrained actor falls within ~100 steps.
@@ -235,7 +235,7 @@ def test_headless_without_sdl_settings(tmp_path):
         from pathlib import Path
         sys.path.insert(0, {str(ROOT / "tests")!r})
         from test_record import make_agent
-        from td3lab.record import record_video
+        from td3lab.train.record import record_video
         res = record_video(make_agent("Pendulum-v1"), "Pendulum-v1",
                            Path({str(tmp_path / "h.mp4")!r}), max_frames=4)
         print(res.frames, os.environ["SDL_VIDEODRIVER"])

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from td3lab import stats
 from td3lab.cli import main
 from td3lab.config import resolve
-from td3lab.logging import EPISODES_HEADER, EVALS_HEADER, TRAIN_HEADER
+from td3lab.report import stats
 from td3lab.report.build import analyse, build_report
 from td3lab.report.metrics import PAPER_TABLE2
+from td3lab.runfolder.layout import LOGS
 
 ROOT = Path(__file__).resolve().parents[1]
 EP_LEN = 100  # steps per synthetic episode
@@ -58,7 +58,7 @@ def write_run(
     sigma = np.where(np.arange(n) < 10, 0.0, 0.2)
     write_csv(
         folder / "episodes.csv",
-        EPISODES_HEADER,
+        LOGS["episodes"],
         [[EP_LEN * (e + 1), e, returns[e], EP_LEN, sigma[e], wall[e]] for e in range(n)],
     )
     rows = []
@@ -67,11 +67,11 @@ def write_run(
         disc = 50.0 + k
         t = wall[step // EP_LEN - 1]
         rows.append([step, r, 1.0, r - 1, r + 1, EP_LEN, disc + bias, disc + bias - 3, disc, t])
-    write_csv(folder / "evals.csv", EVALS_HEADER, rows)
+    write_csv(folder / "evals.csv", LOGS["evals"], rows)
     n_critics = cfg["n_critics"]
     write_csv(
         folder / "train.csv",
-        TRAIN_HEADER,
+        LOGS["train"],
         [
             [s, s, 1.0, -1.0, 10.0, 0.5 if n_critics > 1 else "", 100.0, wall[s // EP_LEN - 1]]
             for s in range(EVAL_EVERY, n * EP_LEN + 1, EVAL_EVERY)

@@ -9,25 +9,30 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from conftest import PENDULUM_SMALL, evals
+from conftest import PENDULUM_SMALL, evals, speed_modes
 
-from td3lab import agent as agent_module
-from td3lab import checkpoint as ckpt
-from td3lab.agent import (
-    TD3Agent,
-    adam_state,
-    adam_step,
-    compiler_missing,
-    resolve_precision,
-    speed_modes,
-)
-from td3lab.buffer import Batch
+from td3lab import text
+from td3lab.algo import fast, td3
+from td3lab.algo.agent import TD3Agent
+from td3lab.algo.fast import adam_minimize, adam_state, compiler_missing, resolve_precision
+from td3lab.algo.td3 import Batch
 from td3lab.config import Config, resolve
-from td3lab.trainer import Trainer
+from td3lab.runfolder import checkpoint as ckpt
+from td3lab.runfolder import layout
+from td3lab.train.loop import Trainer
+from td3lab.train.policies import save_policy
 
 OBS, ACT, B = 24, 4, 64
 DEFAULT = (resolve_precision(Config().precision, torch.device("cpu")), Config().compile)
 OTHER_MODES = [m for m in speed_modes() if m != DEFAULT]
+# Where the CPU has no bfloat16 units, bf16 is emulated, ~20x slower than fp32 (auto never
+# picks it there): the learning tests skip it, the fixed-batch and determinism tests do not.
+NATIVE_BF16 = fast.native_bf16(torch.device("cpu"))
+LEARNING_MODES = [
+    pytest.param(m, marks=pytest.mark.skipif(m[0] == "bf16" and not NATIVE_BF16,
+                                             reason="bf16 is emulated on this CPU"))
+    for m in OTHER_MODES
+]  # fmt: skip
 COMPILER = compiler_missing(torch.device("cpu")) is None  # else compile=true runs eagerly
 # relative tolerance on gradients (Adam's first moments) and on logged statistics
 TOLERANCE = {"fp32": (1e-5, 1e-5), "bf16": (0.10, 0.02)}
@@ -64,6 +69,13 @@ def relative(tensors, reference):
     return float(diff.norm() / ref.norm())
 
 
+def actor_grads(agent, obs):
+    """The actor loss's gradients at the agent's precision, and the loss."""
+    with fast.autocast(agent.precision, agent.device):
+        loss = td3.actor_loss(agent.nets, obs)
+    return torch.autograd.grad(loss, list(agent.actor.parameters())), loss.detach()
+
+
 def moments(optimizer):
     return [optimizer.state[p]["exp_avg"] for p in optimizer.param_groups[0]["params"]]
 
@@ -75,7 +87,7 @@ def test_every_mode_computes_the_fp32_eager_update(preset, mode):
     ref, other = make_agent(preset, ("fp32", False)), make_agent(preset, mode)
     # The actor's gradient from the same weights, at this precision (eagerly).
     (g_ref, loss_ref), (g_other, loss_other) = (
-        a._actor_grads(fixed_batch().obs) for a in (ref, other)
+        actor_grads(a, fixed_batch().obs) for a in (ref, other)
     )
     assert relative(g_other, g_ref) < grad_tol
     assert abs(loss_other - loss_ref) <= stat_tol * abs(loss_ref)
@@ -133,35 +145,38 @@ def test_numpy_policy_is_the_actor_after_every_kind_of_write(tmp_path, preset, m
     assert_policy_is_actor()
     other = make_agent(preset, mode, "seed=7")
     path = tmp_path / "policy.safetensors"
-    ckpt.save_policy(path, other, other.cfg, {})
-    ckpt.load_networks(agent, ckpt.read(path), ("actor", "critics"))
+    save_policy(path, other, other.cfg, {})
+    agent.load_state_dict(ckpt.read_state(ckpt.read(path)), ("actor", "critics"))
     np.testing.assert_allclose(
         agent.policy(obs[0].numpy()), other.policy(obs[0].numpy()), rtol=0, atol=2e-6
     )
     assert_policy_is_actor()
 
 
-@pytest.mark.parametrize("written_out", [False, True], ids=["fused-kernel", "written-out"])
-def test_adam_step_is_torch_adam(monkeypatch, written_out):
-    # written_out: the arithmetic that compiled graphs use, run eagerly here.
-    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: written_out)
+def test_adam_in_the_graph_is_torch_adam_over_100_steps():
+    """The Adam that compiled stages run (written out, on autograd's gradients) against
+    torch.optim.Adam's own step, eagerly, on the same losses."""
     torch.manual_seed(0)
     params = [torch.nn.Parameter(torch.randn(3, 5)), torch.nn.Parameter(torch.randn(5))]
     twins = [torch.nn.Parameter(p.detach().clone()) for p in params]
     ours, torchs = torch.optim.Adam(params, lr=0.01), torch.optim.Adam(twins, lr=0.01, fused=True)
-    for _ in range(5):
-        grads = [torch.randn_like(p) for p in params]
-        adam_step(adam_state(ours, compiled=written_out), tuple(grads))
-        for p, g in zip(twins, grads, strict=True):
-            p.grad = g.clone()
-        torchs.step()
-    close = torch.equal if not written_out else (lambda a, b: torch.allclose(a, b, 1e-6, 1e-7))
+    targets = [[torch.randn_like(p) for p in params] for _ in range(100)]
+    start = [p.detach().clone() for p in params]
+
+    def loss(ps, target):
+        return sum(((p - t) ** 2 * (1 + p.abs())).sum() for p, t in zip(ps, target, strict=True))
+
+    for target in targets:
+        adam_minimize(adam_state(ours))(loss(params, target))
+        td3.minimize_with(torchs)(loss(twins, target))
     for a, b in zip(params, twins, strict=True):
-        assert close(a, b)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert all((a - s).abs().max() > 0.1 for a, s in zip(params, start, strict=True))
     assert ours.state_dict()["state"].keys() == torchs.state_dict()["state"].keys()
     for s, t in zip(ours.state.values(), torchs.state.values(), strict=True):
-        for key in ("step", "exp_avg", "exp_avg_sq"):
-            assert close(s[key], t[key]), key
+        assert float(s["step"]) == float(t["step"]) == 100
+        for key in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(s[key], t[key], rtol=1e-5, atol=1e-7)
 
 
 def test_compile_flag_off_means_eager():
@@ -170,8 +185,8 @@ def test_compile_flag_off_means_eager():
 
 
 def test_no_compiler_falls_back_with_one_warning_line(monkeypatch, capfd):
-    monkeypatch.setattr(agent_module, "compiler_missing", lambda device: "no C++ compiler")
-    monkeypatch.setattr(agent_module, "_warned", set())
+    monkeypatch.setattr(fast, "compiler_missing", lambda device: "no C++ compiler")
+    monkeypatch.setattr(text, "_warned", set())
     a = make_agent("td3", ("fp32", True))
     a.update(fixed_batch())
     err = capfd.readouterr().err.strip().splitlines()
@@ -187,7 +202,7 @@ def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch, capfd):
         return call
 
     monkeypatch.setattr(torch, "compile", broken)
-    monkeypatch.setattr(agent_module, "_warned", set())
+    monkeypatch.setattr(text, "_warned", set())
     a, ref = make_agent("td3", ("fp32", True)), make_agent("td3", ("fp32", False))
     for k in range(2):
         a.update(fixed_batch(k))
@@ -221,7 +236,7 @@ def test_compiled_agents_in_one_process_each_run_their_own_graph():
 
 
 # ---------------------------------------------------------------- learning in each mode
-@pytest.mark.parametrize("mode", OTHER_MODES, ids=mode_id)
+@pytest.mark.parametrize("mode", LEARNING_MODES, ids=mode_id)
 def test_td3_learns_pendulum_in_every_mode(tmp_path, mode):
     # tests/test_learning.py runs the default mode; this is the same test in the others.
     cfg = resolve(
@@ -238,7 +253,7 @@ def test_td3_learns_pendulum_in_every_mode(tmp_path, mode):
     assert returns[-1] > -400, returns
 
 
-@pytest.mark.parametrize("mode", OTHER_MODES, ids=mode_id)
+@pytest.mark.parametrize("mode", LEARNING_MODES, ids=mode_id)
 def test_ddpg_and_batch_norm_train_in_every_mode(tmp_path, mode):
     for algo in ("ddpg", "td3-new-layers"):
         cfg = resolve(
@@ -305,7 +320,7 @@ def assert_resumes_exactly(tmp_path, mode, at, **fields):
     full = tiny_run(tmp_path / "full", mode, **fields)
     cut = tmp_path / "cut"
     tiny_run(cut, mode, **fields)
-    for path in ckpt.list_checkpoints(cut)[1:]:  # back to the first checkpoint
+    for path in layout.list_checkpoints(cut)[1:]:  # back to the first checkpoint
         path.unlink()
     resumed = Trainer.resume(cut, progress=False)
     assert resumed.step == at
@@ -316,14 +331,15 @@ def assert_resumes_exactly(tmp_path, mode, at, **fields):
     return full
 
 
-def test_resume_is_exact_in_the_fastest_mode(tmp_path):
-    assert_resumes_exactly(tmp_path, ("bf16", True), 250, checkpoint_every=250)
+def test_resume_is_exact_in_the_default_mode(tmp_path):
+    # bf16+compile where the CPU has bfloat16 units, the fastest mode there
+    assert_resumes_exactly(tmp_path, DEFAULT, 250, checkpoint_every=250)
 
 
 def test_train_freq_batches_updates_and_resumes_exactly(tmp_path):
     # train_freq K: K updates back to back every K steps; a checkpoint between two rounds
     # (252 is not a multiple of 8) resumes into the same run.
-    full = assert_resumes_exactly(tmp_path, ("bf16", True), 252, train_freq=8, checkpoint_every=252)
+    full = assert_resumes_exactly(tmp_path, DEFAULT, 252, train_freq=8, checkpoint_every=252)
     assert full.agent.updates == (600 // 8 - 100 // 8) * 8
     assert [int(r["updates"]) for r in rows(tmp_path / "full" / "train.csv")] == [
         50 * i for i in range(1, full.agent.updates // 50 + 1)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import json
 import math
 import re
 import tomllib
@@ -20,6 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from td3lab.checks import INT64_MAX
 from td3lab.errors import UsageError
 
 ACTIVATIONS = ("relu", "leaky_relu")
@@ -46,7 +46,8 @@ class Config:
     """Everything a run needs. Defaults are the paper's shared Table 1 values."""
 
     algo: str = _help(
-        "label of the preset this config started from (never branched on)", default="td3"
+        "label of the preset this config started from (never branched on)",
+        default="td3",
     )
     env_id: str = _help("Gymnasium environment id (Box action space)", default="BipedalWalker-v3")
     seed: int = _help("seed of every random generator of the run", default=0)
@@ -236,7 +237,6 @@ def resolve(
 
 
 # The largest integer a TOML file or config.json can hold (TOML integers are 64-bit).
-INT64_MAX = 2**63 - 1
 
 # Upper bounds on sizes, far above any real run, so that an impossible value is refused
 # with one line rather than allocated or looped over; memory is checked separately
@@ -288,8 +288,14 @@ def validate(cfg: Config) -> None:
     hidden = cfg.network.hidden
     cuda_n = bool(re.fullmatch(r"cuda:\d{1,2}", cfg.device))
     checks = [
-        (bool(_LABEL.match(cfg.algo)), "algo must be a short label (letters, digits, ._+-)"),
-        (bool(_ENV_ID.match(cfg.env_id)), f"env_id {cfg.env_id!r} is not a Gymnasium id"),
+        (
+            bool(_LABEL.match(cfg.algo)),
+            "algo must be a short label (letters, digits, ._+-)",
+        ),
+        (
+            bool(_ENV_ID.match(cfg.env_id)),
+            f"env_id {cfg.env_id!r} is not a Gymnasium id",
+        ),
         (cfg.n_critics >= 1, "n_critics must be at least 1"),
         (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
         (cfg.total_steps >= 1, "total_steps must be positive"),
@@ -311,7 +317,10 @@ def validate(cfg: Config) -> None:
             or (cfg.exploration_noise > 0 and cfg.exploration_noise_final > 0),
             "an exponential noise schedule needs positive initial and final sigma",
         ),
-        (cfg.noise_schedule in NOISE_SCHEDULES, f"noise_schedule must be one of {NOISE_SCHEDULES}"),
+        (
+            cfg.noise_schedule in NOISE_SCHEDULES,
+            f"noise_schedule must be one of {NOISE_SCHEDULES}",
+        ),
         (cfg.noise_decay_steps >= 1, "noise_decay_steps must be positive"),
         (cfg.eval_every >= 1, "eval_every must be positive"),
         (cfg.eval_episodes >= 0, "eval_episodes must be >= 0"),
@@ -331,7 +340,10 @@ def validate(cfg: Config) -> None:
             all(h <= MAX_WIDTH for h in hidden),
             f"network.hidden sizes must be at most {MAX_WIDTH:,}",
         ),
-        (cfg.network.activation in ACTIVATIONS, f"network.activation must be one of {ACTIVATIONS}"),
+        (
+            cfg.network.activation in ACTIVATIONS,
+            f"network.activation must be one of {ACTIVATIONS}",
+        ),
         (cfg.network.leaky_relu_slope >= 0, "network.leaky_relu_slope must be >= 0"),
     ]
     for ok, message in checks:
@@ -362,23 +374,15 @@ def warnings_for(cfg: Config) -> list[str]:
     return out
 
 
-def exploration_sigma(cfg: Config, step: int) -> float:
-    """σ of the exploration noise at a given environment step (0 before learning starts)."""
-    if step < cfg.learning_starts:
-        return 0.0
-    start, final = cfg.exploration_noise, cfg.exploration_noise_final
-    frac = min(1.0, (step - cfg.learning_starts) / cfg.noise_decay_steps)
-    if cfg.noise_schedule == "linear":
-        return start + frac * (final - start)
-    if cfg.noise_schedule == "exponential":
-        return start * (final / start) ** frac
-    return start
-
-
-def write_json(path: Path, data: Any) -> None:
-    from td3lab.logging import atomic_write_text
-
-    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+def flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A config dict's fields by dotted name: `network.hidden` and so on."""
+    out: dict[str, Any] = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
 
 
 def field_help(cls: type = Config, prefix: str = "") -> list[tuple[str, str, Any]]:

@@ -8,3 +8,8 @@ class UsageError(Exception):
 class RunFailed(Exception):
     """A run that could not go on (a full disk, another OS error while writing): the CLI
     prints its message as one line and exits with 1. Its last checkpoint is intact."""
+
+
+class StateError(ValueError):
+    """A state dict that does not fit the part loading it; the message says which value.
+    Whoever read the file turns it into a UsageError that names the file."""

@@ -9,10 +9,8 @@ from pathlib import Path
 
 from td3lab.config import MIN_EVALUATIONS, PRESETS
 from td3lab.errors import UsageError
-from td3lab.logging import atomic_write_bytes, atomic_write_text
 from td3lab.report import figures
 from td3lab.report.document import Document
-from td3lab.report.format import duration
 from td3lab.report.metrics import (
     EVAL_LAST,
     LAST_FRACTION,
@@ -32,7 +30,9 @@ from td3lab.report.metrics import (
     reward_scale,
 )
 from td3lab.report.runs import Run, find_runs, group_runs, load_run
-from td3lab.stats import probability_of_improvement_ci
+from td3lab.report.stats import probability_of_improvement_ci
+from td3lab.runfolder.files import atomic_write_bytes, atomic_write_text
+from td3lab.text import duration
 
 
 @dataclass
@@ -411,7 +411,14 @@ def _aggregate(doc: Document, metrics: list[GroupMetrics], envs: list[str], reps
     )
     aggs = aggregates(metrics, reps)
     doc.table(
-        ["group", "env", "seeds scored", "IQM [95% CI]", "median [95% CI]", "mean [95% CI]"],
+        [
+            "group",
+            "env",
+            "seeds scored",
+            "IQM [95% CI]",
+            "median [95% CI]",
+            "mean [95% CI]",
+        ],
         [
             [
                 a.group.label,
@@ -477,7 +484,10 @@ def _figures(doc, images, metrics, envs, thresholds, window, reps) -> None:
         suffix = "" if len(envs) == 1 else "_" + "".join(c if c.isalnum() else "_" for c in env)
         heading = "Comparison of groups" + ("" if len(envs) == 1 else f" ({env})")
         doc.heading(2, heading)
-        for against, what in (("steps", "environment steps"), ("time", "wall-clock time")):
+        for against, what in (
+            ("steps", "environment steps"),
+            ("time", "wall-clock time"),
+        ):
             name = _unique(f"compare_{against}{suffix}.png", used)
             images[name] = figures.comparison_figure(env_metrics, thresholds[env], reps, against)
             doc.image(

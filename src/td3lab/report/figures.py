@@ -12,7 +12,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from td3lab import stats
+from td3lab.report import stats
 from td3lab.report.metrics import MIN_SEEDS_FOR_CI, PAPER_FIGURE, GroupMetrics
 
 DPI = 100
@@ -32,7 +32,9 @@ def _colors(n: int) -> list:
     return [cmap(i % 10) for i in range(n)]
 
 
-def align_on_x(pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def align_on_x(
+    pairs: list[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
     """The x values every seed has (e.g. evaluation steps) and a seeds × points array."""
     pairs = [(x, y) for x, y in pairs if x.size]
     if not pairs:
@@ -127,7 +129,13 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
             fontsize=8,
         )
     else:
-        ax.text(0.5, 0.5, "no finished training episode yet", ha="center", transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no finished training episode yet",
+            ha="center",
+            transform=ax.transAxes,
+        )
     figure = PAPER_FIGURE.get(gm.group.algo)
     paper = f" (paper's Figure {figure})" if figure else ""
     ax.set_title(f"{gm.group.label}: return per training episode, {len(runs)} seed(s){paper}")
@@ -205,7 +213,15 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
                 x, ys = align_on_x([(e["step"], e[column]) for e in evals])
                 if x.size:
                     mean = stats.bootstrap_mean_band(ys, reps)[0]
-                    ax.plot(x, mean, color=color, ls=ls, lw=1.5, label=label, **_marker(x.size))
+                    ax.plot(
+                        x,
+                        mean,
+                        color=color,
+                        ls=ls,
+                        lw=1.5,
+                        label=label,
+                        **_marker(x.size),
+                    )
             ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, "no evaluation yet", ha="center", transform=ax.transAxes)

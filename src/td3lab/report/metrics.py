@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from td3lab import stats
+from td3lab.report import stats
 from td3lab.report.runs import Group, Run
 
 EVAL_LAST = 10  # evaluations averaged for the final evaluation return
@@ -19,7 +19,11 @@ INFLECTIONS = 3  # at most this many inflection points per group
 
 # Stability words: a group earns a word when both of its relative measures are below that
 # word's bounds (std of late evaluations / scale, largest smoothed drop / scale).
-STABILITY_WORDS = (("Very High", 0.05, 0.10), ("High", 0.10, 0.20), ("Moderate", 0.20, 0.40))
+STABILITY_WORDS = (
+    ("Very High", 0.05, 0.10),
+    ("High", 0.10, 0.20),
+    ("Moderate", 0.20, 0.40),
+)
 STABILITY_LOWEST = "Low"
 
 # The paper's own Table 2 (BipedalWalker-v3): average reward, stability, training time.
@@ -42,7 +46,7 @@ MIN_SEEDS_FOR_CI = 3
 
 def env_threshold(env_id: str) -> float | None:
     """The environment's own "solved" return from gymnasium's registry, if it has one."""
-    from td3lab.envs import reward_threshold
+    from td3lab.train.envs import reward_threshold
 
     value = reward_threshold(env_id)  # looked up without importing the id's module
     return float(value) if value is not None else None
@@ -73,7 +77,7 @@ class RunMetrics:
 
 
 def _status_float(run: Run, key: str) -> float:
-    value = (run.status or {}).get(key)
+    value = run.status.get(key)
     return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else NAN
 
 
@@ -126,7 +130,7 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
         wall_time=wall,
         steps_per_s=steps_per_s,
         updates_per_s=updates_per_s,
-        device=str((run.status or {}).get("device", "?")),
+        device=str(run.status.get("device", "?")),
         reach_episode=reach,
         reach_step=float(ep["step"][reach]) if reach is not None else None,
         reach_time=float(ep["wall_time"][reach]) if reach is not None else None,

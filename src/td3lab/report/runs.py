@@ -10,8 +10,10 @@ from typing import Any
 
 import numpy as np
 
+from td3lab.config import flatten
 from td3lab.errors import UsageError
-from td3lab.logging import EPISODES_HEADER, EVALS_HEADER, TRAIN_HEADER, read_csv
+from td3lab.runfolder import layout
+from td3lab.runfolder.files import read_csv
 
 # Config fields that never make two runs belong to different groups: seed is what a group
 # is taken over, and algo is already the first part of the group key.
@@ -24,7 +26,7 @@ class Run:
 
     path: Path
     config: dict[str, Any]
-    status: dict[str, Any] | None
+    status: layout.Status
     episodes: dict[str, np.ndarray]
     evals: dict[str, np.ndarray]
     train: dict[str, np.ndarray]
@@ -54,24 +56,18 @@ class Run:
     @property
     def steps_done(self) -> int:
         """Steps reached: run.json's count, else the latest step any CSV has seen."""
-        if self.status and isinstance(self.status.get("steps_done"), int | float):
-            return int(self.status["steps_done"])
+        if self.status.steps_done is not None:
+            return self.status.steps_done
         last = [t["step"][-1] for t in (self.episodes, self.evals, self.train) if t["step"].size]
         return int(max(last)) if last else 0
 
     @property
     def state(self) -> str:
-        if self.status is None:
-            return "no run.json"
-        return str(self.status.get("status", "unknown"))
+        return self.status.state
 
     @property
     def finished(self) -> bool:
-        return (
-            self.state == "finished"
-            and self.total_steps is not None
-            and self.steps_done >= self.total_steps
-        )
+        return self.status.finished(self.config.get("total_steps"))
 
 
 @dataclass
@@ -119,12 +115,10 @@ def find_runs(paths: list[Path]) -> list[Path]:
             raise UsageError(f"{path} does not exist")
         if not path.is_dir():
             raise UsageError(f"{path} is not a folder")
-        if (path / "config.json").is_file():
+        if layout.is_run_folder(path):
             found.append(path)
             continue
-        runs = sorted(p.parent for p in path.rglob("config.json") if p.is_file())
-        # A config.json inside a run folder's own subfolders is not a run of its own.
-        runs = [r for r in runs if not any(o in r.parents for o in runs)]
+        runs = layout.find_run_folders(path)
         if not runs:
             raise UsageError(f"no run folders under {path} (a run folder holds config.json)")
         found += runs
@@ -176,56 +170,30 @@ def _check_header(path: Path, got: list[str | None], want: list[str]) -> None:
         )
 
 
-def _read_json(path: Path) -> Any:
-    with open(path, encoding="utf-8") as f:
-        return json.load(f)
-
-
 def load_run(path: Path) -> Run:
     """Read one run folder; a user-facing problem with it raises UsageError."""
     path = Path(path)
-    try:
-        config = _read_json(path / "config.json")
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UsageError(f"{path / 'config.json'}: not valid JSON ({e})") from None
-    if not isinstance(config, dict):
-        raise UsageError(f"{path / 'config.json'}: not a JSON object")
+    config = layout.read_config(path)
     for key, kind in (("algo", str), ("seed", int)):
         if not isinstance(config.get(key), kind) or isinstance(config.get(key), bool):
             raise UsageError(
-                f"{path / 'config.json'}: field '{key}' missing or not a {kind.__name__}"
+                f"{path / layout.CONFIG}: field '{key}' missing or not a {kind.__name__}"
             )
-    warnings = []
-    status = None
-    try:
-        status = _read_json(path / "run.json")
-        if not isinstance(status, dict):
-            status = None
-            warnings.append(f"{path.name}: run.json is not a JSON object; treated as unfinished")
-    except FileNotFoundError:
-        warnings.append(f"{path.name}: no run.json; treated as unfinished")
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        # run.json only adds status and timing, so a broken one costs those, not the report.
-        warnings.append(f"{path.name}: run.json is not valid JSON; treated as unfinished")
+    # run.json only adds status and timing, so a broken one costs those, not the report.
+    status = layout.read_status(path)
+    warnings = [f"{path.name}: {status.problem}; treated as unfinished"] if status.problem else []
     return Run(
         path=path,
         config=config,
         status=status,
-        episodes=_read_table(path / "episodes.csv", EPISODES_HEADER),
-        evals=_read_table(path / "evals.csv", EVALS_HEADER),
-        train=_read_table(path / "train.csv", TRAIN_HEADER),
+        **{name: _read_table(layout.log_path(path, name), h) for name, h in layout.LOGS.items()},
         warnings=warnings,
     )
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
-    out: dict[str, str] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = json.dumps(v, separators=(",", ":"))
-    return out
+def _flatten(d: dict[str, Any]) -> dict[str, str]:
+    """Config fields by dotted name, each value as compact JSON (hashable, comparable)."""
+    return {k: json.dumps(v, separators=(",", ":")) for k, v in flatten(d).items()}
 
 
 def grid_fields(runs: list[Run]) -> dict[str, list[str]]:

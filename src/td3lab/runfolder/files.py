@@ -1,10 +1,12 @@
-"""Metric files of a run folder: atomic whole-file writes, whole-row CSV appends, TensorBoard."""
+"""How run-folder files are written and read: atomic whole-file writes, whole-row CSV
+appends, CSVs read while they grow, TensorBoard. `layout` says which files there are."""
 
 from __future__ import annotations
 
 import contextlib
 import csv
 import io
+import json
 import os
 import tempfile
 import threading
@@ -13,30 +15,6 @@ from pathlib import Path
 from typing import Any
 
 from td3lab.errors import UsageError
-
-EPISODES_HEADER = ["step", "episode", "return", "length", "exploration_sigma", "wall_time"]
-EVALS_HEADER = [
-    "step",
-    "return_mean",
-    "return_std",
-    "return_min",
-    "return_max",
-    "length_mean",
-    "q_estimate",
-    "q_min_estimate",
-    "discounted_return",
-    "wall_time",
-]
-TRAIN_HEADER = [
-    "step",
-    "updates",
-    "critic_loss",
-    "actor_loss",
-    "q_mean",
-    "critic_disagreement",
-    "updates_per_s",
-    "wall_time",
-]
 
 
 @contextlib.contextmanager
@@ -66,6 +44,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
+
+
+def write_json(path: Path, data: Any) -> None:
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
 def _format(value: Any) -> str:
@@ -199,3 +181,24 @@ class TensorBoard:
         except OSError:
             if not quiet:
                 raise
+
+
+def last_row(path: Path) -> dict[str, str] | None:
+    """The last complete row of a CSV, read from its end (the file may be growing)."""
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().decode(errors="replace")
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 8192))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return None
+    lines = tail.split("\n")[:-1]  # the part after the last newline is not a row yet
+    if not lines or (len(lines) == 1 and size <= len(header)):
+        return None
+    names = next(csv.reader([header]), [])
+    values = next(csv.reader([lines[-1]]), [])
+    if len(values) != len(names) or values == names:
+        return None
+    return dict(zip(names, values, strict=True))

@@ -16,9 +16,9 @@ import gymnasium as gym
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from td3lab.agent import TD3Agent
-from td3lab.envs import RECORD_STREAM, ActionScaler, episode_seed, make_env
+from td3lab.algo.agent import TD3Agent
 from td3lab.errors import UsageError
+from td3lab.train.envs import RECORD_STREAM, ActionScaler, episode_seed, make_env
 
 FORMATS = (".mp4", ".gif")
 
@@ -340,7 +340,7 @@ class _GifSink(_Sink):
     def _write(self, frame: np.ndarray, n: int, seconds: float) -> None:
         # A hold is one frame with a long duration (hold_frames is 1): Pillow would merge
         # repeated identical frames into one anyway, and readers must count what we report.
-        # Fast octree: 10x faster than Pillow's default median cut and, on these flat-coloured
+        # Fast octree: much faster than Pillow's default median cut and, on these flat-coloured
         # renders, half the file size; no dithering, which would only add noise to compress.
         img = Image.fromarray(frame).quantize(
             256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE

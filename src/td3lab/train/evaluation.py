@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from td3lab.agent import TD3Agent
-from td3lab.envs import ActionScaler, episode_env
+from td3lab.algo.agent import TD3Agent
+from td3lab.train.envs import ActionScaler, episode_env
 
 
 @dataclass
@@ -67,7 +67,11 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         lengths.append(length)
         discounted.append(disc)
     return EvalResult(
-        np.array(returns), np.array(lengths), np.array(q1s), np.array(qmins), np.array(discounted)
+        np.array(returns),
+        np.array(lengths),
+        np.array(q1s),
+        np.array(qmins),
+        np.array(discounted),
     )
 
 

@@ -250,7 +250,10 @@ def probability_of_improvement_ci(
 
 
 def bootstrap_mean_band(
-    curves: np.ndarray, reps: int = 1000, level: float = 0.95, seed: int = BOOTSTRAP_SEED
+    curves: np.ndarray,
+    reps: int = 1000,
+    level: float = 0.95,
+    seed: int = BOOTSTRAP_SEED,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean over rows (seeds) of `curves` (seeds × points) and a pointwise percentile
     bootstrap band, resampling whole seeds so that each replicate is a set of curves."""

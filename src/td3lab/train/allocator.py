@@ -1,10 +1,8 @@
 """jemalloc for the `td3lab` command on Linux.
 
 Every PyTorch CPU operator allocates its output, and every oneDNN matrix product its
-descriptors and scratchpad; with glibc's malloc that bookkeeping is ~10 µs of each small
-bfloat16 product here (a 32x32 product: 20 µs with glibc, 10 µs with jemalloc), and an
-update has sixteen of them. Measured on the 2-core AMX machine (docs/speed.md): the TD3
-update alone +13%, `td3lab train` end to end 319 -> 354 steps/s.
+descriptors and scratchpad: with glibc's malloc that bookkeeping is a large share of a
+small product (docs/speed.md has the measurements).
 
 A process cannot change its allocator once it runs, so the command line executes itself
 again, once, with jemalloc in LD_PRELOAD: what PyTorch's own launcher does with

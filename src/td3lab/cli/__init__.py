@@ -1,4 +1,5 @@
-"""`td3lab` command line: presets, train (and the subcommands other modules register)."""
+"""`td3lab` command line: presets, train, eval, record, export; compare and report are
+in their own modules here."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from td3lab import allocator, compare, report
+from td3lab.cli import compare, report
 from td3lab.errors import RunFailed, UsageError
 
 
@@ -82,7 +83,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, help="run folder (default runs/ALGO-ENV-sSEED)")
     p.add_argument(
-        "--resume", type=Path, metavar="RUN", help="carry on RUN from its latest checkpoint"
+        "--resume",
+        type=Path,
+        metavar="RUN",
+        help="carry on RUN from its latest checkpoint",
     )
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     p.add_argument("--threads", type=int, help="PyTorch intra-op threads")
@@ -94,7 +98,8 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from td3lab.config import resolve, warnings_for
-    from td3lab.trainer import Interrupted, Trainer, lock_run_folder
+    from td3lab.runfolder.layout import lock_run
+    from td3lab.train.loop import Interrupted, Trainer
 
     if args.threads is not None:
         if args.threads < 1:
@@ -115,7 +120,10 @@ def _train(args: argparse.Namespace) -> int:
             print(f"td3lab: warning: {note}", file=sys.stderr)
         if trainer.step >= trainer.cfg.total_steps:
             trainer.complete()
-            print(f"td3lab: {args.resume} already finished ({trainer.step} steps)", file=sys.stderr)
+            print(
+                f"td3lab: {args.resume} already finished ({trainer.step} steps)",
+                file=sys.stderr,
+            )
             return 0
         print(f"td3lab: resuming {args.resume} at step {trainer.step}", file=sys.stderr)
     else:
@@ -141,7 +149,7 @@ def _train(args: argparse.Namespace) -> int:
         for warning in warnings_for(cfg):
             print(f"td3lab: warning: {warning}", file=sys.stderr)
         if args.force and out.exists():
-            lock_run_folder(out).close()  # refuses to delete a folder that is training
+            lock_run(out).close()  # refuses to delete a folder that is training
             shutil.rmtree(out)
         print(
             f"td3lab: training {cfg.algo} on {cfg.env_id} (seed {cfg.seed}) into {out}",
@@ -165,20 +173,22 @@ def _train(args: argparse.Namespace) -> int:
 
 def _summary(trainer: Any) -> None:
     """What a finished run gave and where to look next."""
-    from td3lab.report.format import duration
+    from td3lab.runfolder import layout
+    from td3lab.text import duration
 
     out, wall = trainer.out, trainer.wall_time()
-    best = trainer.best_eval
+    best = trainer.counters.best_eval
     lines = [f"td3lab: finished {trainer.step:,} steps in {duration(wall)} into {out}"]
-    if trainer.last_eval is not None and best is not None:
+    if trainer.counters.last_eval is not None and best is not None:
         lines.append(
-            f"  evaluation return: final {trainer.last_eval:.1f}, best {best[0]:.1f} "
+            f"  evaluation return: final {trainer.counters.last_eval:.1f}, best {best[0]:.1f} "
             f"at step {best[1]:,}"
         )
-    best_file = ", best.safetensors" if best is not None else ""
+    files = [f"{name}.csv" for name in layout.LOGS]
+    files += [layout.BEST] if best is not None else []
     which = "" if best is not None else " --checkpoint last"
     lines += [
-        f"  files: {out}/episodes.csv, evals.csv, train.csv{best_file}, checkpoints/",
+        f"  files: {out}/{', '.join(files)}, {layout.CHECKPOINTS}/",
         f"  next: td3lab eval {out}{which} --episodes 100 | td3lab record {out}{which} "
         f"--out video.mp4 | td3lab report {out}",
     ]
@@ -261,25 +271,17 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _policy_file(args: argparse.Namespace) -> Path:
-    from td3lab.checkpoint import resolve_checkpoint
+    from td3lab.train.policies import policy_file
 
-    if args.run.is_file():
-        return args.run
-    if not args.run.exists():
-        raise UsageError(f"{args.run} does not exist")
-    if not args.run.is_dir():
-        raise UsageError(f"{args.run} is neither a run folder nor a checkpoint file")
-    if not (args.run / "config.json").is_file():
-        raise UsageError(f"{args.run} is not a td3lab run folder (no config.json)")
-    return resolve_checkpoint(args.run, args.checkpoint)
+    return policy_file(args.run, args.checkpoint)
 
 
 def _eval(args: argparse.Namespace) -> int:
     import json
 
-    from td3lab.checkpoint import load_agent
-    from td3lab.envs import CLI_EVAL_STREAM, episode_seed, reward_threshold
-    from td3lab.evaluation import evaluate, is_solved
+    from td3lab.train.envs import CLI_EVAL_STREAM, episode_seed, reward_threshold
+    from td3lab.train.evaluation import evaluate, is_solved
+    from td3lab.train.policies import load_agent
 
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
@@ -318,8 +320,8 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from td3lab.checkpoint import load_agent
-    from td3lab.record import record_video
+    from td3lab.train.policies import load_agent
+    from td3lab.train.record import record_video
 
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
@@ -340,8 +342,8 @@ def _record(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from td3lab.checkpoint import export_policy, load_agent
-    from td3lab.envs import make_env
+    from td3lab.train.envs import make_env
+    from td3lab.train.policies import export_policy, load_agent
 
     if args.out.suffix != ".safetensors":
         raise UsageError("--out must end in .safetensors")
@@ -371,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # run as a program, not called from Python: jemalloc, if found
+        from td3lab.train import allocator
+
         allocator.reexec_with_jemalloc(sys.argv[1:])
     try:
         parser = build_parser()

@@ -9,6 +9,7 @@ separate forward passes.
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -98,9 +99,15 @@ class EnsembleMLP(nn.Module):
         if members is None:
             members = slice(0, self.members)
         else:  # slicing only when needed: the backward of a slice scatters into zeros
-            weights, biases = [w[members] for w in weights], [b[members] for b in biases]
+            weights, biases = (
+                [w[members] for w in weights],
+                [b[members] for b in biases],
+            )
         if detach_params:
-            weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
+            weights, biases = (
+                [w.detach() for w in weights],
+                [b.detach() for b in biases],
+            )
         m = members.stop - members.start
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(m, *x.shape)
@@ -137,45 +144,6 @@ class Actor(nn.Module):
         return torch.tanh(self.net(obs, batch_stats=batch_stats)[0])
 
 
-class NumpyPolicy:
-    """The actor for one observation on a CPU, in NumPy, on views of the actor's own memory.
-
-    Acting is one observation at a time, where PyTorch's per-operator dispatch (~5-10 µs an
-    operator, a dozen operators) is most of the cost: measured in the training loop, 300 µs
-    a step with `Actor`, 100 µs with this. The views stay valid because the update, the soft
-    update and checkpoint loading all write the weights and batch-norm statistics in place.
-    Equal to `Actor` in eval mode up to float32 rounding (~1e-7).
-    """
-
-    def __init__(self, actor: Actor) -> None:
-        net = actor.net
-        if net.weights[0].device.type != "cpu":
-            raise ValueError("NumpyPolicy needs an actor on the CPU")
-        *self.hidden, self.output = [
-            (w.detach()[0].numpy(), b.detach()[0, 0].numpy())
-            for w, b in zip(net.weights, net.biases, strict=True)
-        ]
-        self.norms = [
-            (n.running_mean.numpy(), n.running_var.numpy(), n.weight.detach().numpy(),
-             n.bias.detach().numpy(), n.eps)
-            for n in net.norms
-        ]  # fmt: skip
-        self.leaky = net.spec.activation == "leaky_relu"
-        self.slope = net.spec.leaky_relu_slope
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """μ(s) for one observation `[obs_dim]`, float32 `[act_dim]` in [-1, 1]."""
-        x = np.asarray(obs, dtype=np.float32)
-        for i, (w, b) in enumerate(self.hidden):
-            x = x @ w + b
-            if self.norms:
-                mean, var, weight, bias, eps = self.norms[i]
-                x = (x - mean) / np.sqrt(var + eps) * weight + bias
-            x = np.where(x > 0, x, x * self.slope) if self.leaky else np.maximum(x, 0)
-        w_out, b_out = self.output
-        return np.tanh(x @ w_out + b_out)
-
-
 class Critics(nn.Module):
     """N critics Q_i(s, a) held as one ensemble; returns `[N, B]`."""
 
@@ -200,3 +168,51 @@ class Critics(nn.Module):
         x = torch.cat([obs, act], dim=-1)
         out = self.net(x, members=slice(0, 1), detach_params=detach_params, batch_stats=batch_stats)
         return out[0, :, 0]
+
+
+class PolicyLayer(NamedTuple):
+    """One layer of the policy as acting reads it: `x @ weight + bias`, then batch norm with
+    the running statistics (`norm`: mean, var, weight, bias, eps) on a hidden layer that has it."""
+
+    weight: Any  # [in, out]
+    bias: Any  # [out]
+    norm: tuple[Any, Any, Any, Any, float] | None
+
+
+def policy_layers(actor: Actor) -> list[PolicyLayer]:
+    """The actor's layers as views of its own tensors: what acting, the NumPy path and
+    export read, and what loading an exported policy writes into. The views stay valid
+    because the update, the soft update and checkpoint loading all write in place."""
+    net = actor.net
+    layers = []
+    for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+        norm = None
+        if net.norms and i < len(net.norms):
+            bn = net.norms[i]
+            norm = (
+                bn.running_mean,
+                bn.running_var,
+                bn.weight.detach(),
+                bn.bias.detach(),
+                bn.eps,
+            )
+        layers.append(PolicyLayer(w.detach()[0], b.detach()[0, 0], norm))
+    return layers
+
+
+def policy_forward(layers: list[PolicyLayer], x: Any, spec: NetworkConfig) -> Any:
+    """μ(s) in [-1, 1] with batch norm in eval mode, for NumPy arrays or torch tensors of
+    observations `[..., obs_dim]`: the policy's one inference forward. Equal to `Actor` in
+    eval mode up to float32 rounding."""
+    xp = np if isinstance(x, np.ndarray) else torch
+    *hidden, (w_out, b_out, _) = layers
+    for w, b, norm in hidden:
+        x = x @ w + b
+        if norm is not None:
+            mean, var, weight, bias, eps = norm
+            x = (x - mean) / xp.sqrt(var + eps) * weight + bias
+        if spec.activation == "leaky_relu":
+            x = xp.where(x > 0, x, x * spec.leaky_relu_slope)
+        else:
+            x = np.maximum(x, 0) if xp is np else torch.relu(x)
+    return xp.tanh(x @ w_out + b_out)

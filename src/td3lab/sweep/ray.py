@@ -49,16 +49,24 @@ import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 import td3lab
-from td3lab import compare
-from td3lab.compare import Planned, Tally
 from td3lab.errors import UsageError
-from td3lab.logging import atomic_write_bytes
-from td3lab.report.format import duration
+from td3lab.runfolder import layout
+from td3lab.runfolder.files import atomic_write_bytes
+from td3lab.runfolder.transfer import (
+    checkpoint_names,
+    folder_snapshot,
+    inside,
+    travelling_files,
+    write_files,
+)
+from td3lab.sweep import plan as planning
+from td3lab.sweep.plan import Planned
+from td3lab.sweep.progress import Tally, job_line, projection_line
+from td3lab.text import duration
 
 # Placeholders in the train arguments for what only the node knows.
 RUN = "@RUN@"
 CONFIG = "@CONFIG@"
-CHECKPOINTS = "checkpoints"
 
 POLL_S = 0.5  # driver: how often it takes what the tasks sent
 SCAN_S = 1.0  # task: how often it looks for a new checkpoint
@@ -131,84 +139,6 @@ def _bundle_bytes(payload: Any) -> int:
 
 
 # ---------------------------------------------------------------------------------- files
-
-
-def _skipped(rel: Path) -> bool:
-    """The lock, temporary files (`.lock`, `.NAME.tmp`) and checkpoints set aside as
-    damaged (`NAME.damaged`) never travel."""
-    return any(part.startswith(".") for part in rel.parts) or rel.name.endswith(".damaged")
-
-
-def _checkpoint_step(name: str) -> int | None:
-    m = compare.CHECKPOINT_NAME.match(name)
-    return int(m.group(1)) if m else None
-
-
-def _checkpoints(folder: Path) -> list[str]:
-    """Checkpoint file names, oldest first."""
-    try:
-        names = [p.name for p in (folder / CHECKPOINTS).iterdir()]
-    except OSError:
-        return []
-    return sorted((n for n in names if _checkpoint_step(n) is not None), key=_checkpoint_step)
-
-
-def _run_files(folder: Path) -> list[Path]:
-    """Every file of a run folder that travels, as paths relative to it."""
-    if not folder.is_dir():
-        return []
-    out = []
-    for path in sorted(folder.rglob("*")):
-        rel = path.relative_to(folder)
-        if not _skipped(rel) and path.is_file():
-            out.append(rel)
-    return out
-
-
-def folder_snapshot(folder: Path) -> dict[str, bytes]:
-    """What a task needs to carry on a run: every file except the older checkpoints."""
-    ckpts = _checkpoints(folder)
-    older = {f"{CHECKPOINTS}/{n}" for n in ckpts[:-1]}
-    files: dict[str, bytes] = {}
-    for rel in _run_files(folder):
-        key = rel.as_posix()
-        if key not in older:
-            with contextlib.suppress(FileNotFoundError):
-                files[key] = (folder / rel).read_bytes()
-    return files
-
-
-def _inside(folder: Path, rel: str) -> Path:
-    """`folder/rel`, refusing a path that would leave the folder."""
-    parts = Path(rel).parts
-    if not parts or Path(rel).is_absolute() or any(p in ("..", "") for p in parts):
-        raise ValueError(f"refusing file path {rel!r}")
-    return folder.joinpath(*parts)
-
-
-def write_files(folder: Path, files: dict[str, bytes], checkpoints: list[str] | None) -> None:
-    """Write a bundle into a run folder, each file atomically, in an order that keeps the
-    folder resumable at every moment: the CSVs and the rest first, then new checkpoints (so
-    no checkpoint has seen more CSV rows than the folder holds), then old checkpoints go,
-    and run.json, which says what the folder is, comes last."""
-
-    def order(rel: str) -> int:
-        return 2 if rel == "run.json" else 1 if rel.startswith(f"{CHECKPOINTS}/") else 0
-
-    for rel in sorted(files, key=order):
-        if order(rel) == 2:
-            continue
-        path = _inside(folder, rel)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, files[rel])
-    if checkpoints is not None:
-        keep = set(checkpoints)
-        for name in _checkpoints(folder):
-            if name not in keep:
-                (folder / CHECKPOINTS / name).unlink(missing_ok=True)
-    if "run.json" in files:
-        folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(folder / "run.json", files["run.json"])
 
 
 def append_bytes(path: Path, data: bytes) -> None:
@@ -326,7 +256,7 @@ class Attempt:
         wanted = self.spec["transfer"]
         if wanted == "stream":
             return "stream"
-        marker = Path(self.spec["out"]) / "logs" / self.spec["marker"]
+        marker = layout.sweep_logs(self.spec["out"]) / self.spec["marker"]
         try:
             sees = marker.read_text() == self.spec["token"]
         except OSError:
@@ -360,24 +290,24 @@ class Attempt:
         (self.tmp / "owner").write_text(str(os.getpid()))
         if self.mode == "shared":
             self.folder = Path(spec["out"]) / self.name
-            self.log = Path(spec["out"]) / "logs" / f"{self.name}.log"
+            self.log = layout.sweep_log(spec["out"], self.name)
         else:
             self.folder = self.tmp / self.name
             self.folder.mkdir()
             self.log = self.tmp / "train.log"
             for rel, data in (files or {}).items():
-                path = _inside(self.folder, rel)
+                path = inside(self.folder, rel)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_bytes(data)
             # The driver holds these already: only what changes from here on travels back.
-            for rel in _run_files(self.folder):
+            for rel in travelling_files(self.folder):
                 self.sent[rel.as_posix()] = self._signature(self.folder / rel)
-            self.sent_checkpoints = set(_checkpoints(self.folder))
+            self.sent_checkpoints = set(checkpoint_names(self.folder))
         self.config_file = None
         if spec["config_toml"] is not None:
             self.config_file = self.tmp / "config.toml"
             self.config_file.write_bytes(spec["config_toml"])
-        self.base_steps = compare.read_progress(self.folder)["steps"]
+        self.base_steps = layout.read_progress(self.folder)["steps"]
 
     def _remove_stale(self, root: Path) -> None:
         """Folders that attempts of this run left behind when their worker was killed."""
@@ -390,14 +320,14 @@ class Attempt:
                 shutil.rmtree(old, ignore_errors=True)
 
     def _argv(self) -> list[str]:
-        resume = (self.folder / "config.json").is_file()
+        resume = layout.is_run_folder(self.folder)
         args = self.spec["resume_args" if resume else "new_args"]
         swap = {RUN: str(self.folder), CONFIG: str(self.config_file)}
         return ["-m", "td3lab", "train", *(swap.get(a, a) for a in args)]
 
     def _train(self) -> dict[str, Any]:
         argv = self._argv()
-        env = compare._child_env(self.spec["threads"])
+        env = planning.child_env(self.spec["threads"])
         header = (
             f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} [ray: node {self.node}, "
             f"attempt {self.id}] {' '.join([sys.executable, *argv])}\n"
@@ -452,7 +382,7 @@ class Attempt:
     # Sending files back -----------------------------------------------------------------
     @staticmethod
     def _ckpt_keys(names: list[str]) -> set[str]:
-        return {f"{CHECKPOINTS}/{n}" for n in names}
+        return {f"{layout.CHECKPOINTS}/{n}" for n in names}
 
     @staticmethod
     def _signature(path: Path) -> tuple[int, int, int]:
@@ -460,7 +390,7 @@ class Attempt:
         return (st.st_ino, st.st_size, st.st_mtime_ns)
 
     def _progress(self) -> dict[str, Any]:
-        progress = compare.read_progress(self.folder)
+        progress = layout.read_progress(self.folder)
         elapsed = time.monotonic() - self.started
         done = progress["steps"] - self.base_steps
         progress["steps_per_s"] = done / elapsed if elapsed > 0 and done > 0 else None
@@ -472,20 +402,24 @@ class Attempt:
             return
         self.last_scan = now
         stream = self.mode == "stream"
-        ckpts = _checkpoints(self.folder) if stream else []
+        ckpts = checkpoint_names(self.folder) if stream else []
         new_ckpts = [c for c in ckpts if c not in self.sent_checkpoints]
         sync = stream and (final or bool(new_ckpts) or now - self.last_sync >= SYNC_S)
         if not (sync or final or now - self.last_beat >= HEARTBEAT_S):
             return
-        bundle: dict[str, Any] = {"progress": self._progress(), "final": final, "died": died}
+        bundle: dict[str, Any] = {
+            "progress": self._progress(),
+            "final": final,
+            "died": died,
+        }
         sigs: dict[str, tuple[int, int, int]] = {}
         if sync:
             files: dict[str, bytes] = {}
             # The checkpoints are listed before the CSVs are read: the CSVs sent then hold
             # at least the rows every checkpoint sent has seen.
-            for rel in _run_files(self.folder):
+            for rel in travelling_files(self.folder):
                 key = rel.as_posix()
-                if key.startswith(f"{CHECKPOINTS}/") and Path(key).name not in new_ckpts:
+                if key.startswith(f"{layout.CHECKPOINTS}/") and Path(key).name not in new_ckpts:
                     continue
                 try:
                     sig = self._signature(self.folder / rel)
@@ -497,7 +431,7 @@ class Attempt:
                 sigs[key] = sig
             bundle["files"] = files
             if new_ckpts or final:
-                bundle["checkpoints"] = ckpts
+                bundle["kept"] = ckpts
             log = self.log.read_bytes()
             if len(log) > self.log_sent:
                 bundle["log"] = log[self.log_sent :]
@@ -633,7 +567,7 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     retries = DEFAULT_RETRIES if args.max_retries is None else args.max_retries
     if retries < 0:
         raise UsageError("--max-retries must be 0 or more")
-    every = compare.progress_every(args)
+    every = planning.progress_every(args)
     return {
         "threads": threads,
         "max_concurrent": args.max_concurrent,
@@ -643,11 +577,10 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def run_compare_ray(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     opts = _options(args)
-    runs = compare.plan(args)
-    for warning in compare.config_warnings(runs):
-        print(f"td3lab compare: warning: {warning}", file=sys.stderr, flush=True)
+    runs = planning.plan(args)
+    planning.print_warnings(runs)
     for p in runs:
         device = str(p.config.get("device", "cpu"))
         if device.startswith("cuda:"):
@@ -657,19 +590,14 @@ def run_compare_ray(args: argparse.Namespace) -> int:
             )
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
-    counts = {s: sum(p.state == s for p in runs) for s in ("finished", "unfinished", "new")}
-    head = (
-        f"td3lab compare: {len(runs)} run(s) into {out}: {counts['finished']} finished, "
-        f"{counts['unfinished']} unfinished, {counts['new']} new"
-    )
+    head = planning.plan_line(runs, out)
     per_run = f"each run {opts['threads']} CPU(s) × {opts['threads']} thread(s)"
     if any(_gpus(p) for p in todo):
         per_run += " + 1 GPU"
     if args.dry_run or not todo:
         print(f"{head}; " + (f"Ray: {per_run}" if todo else "nothing to run"), flush=True)
         if args.dry_run:
-            for p in runs:
-                print(f"  {p.label}: {p.state} -> {p.folder}")
+            planning.print_plan(runs)
             return 0
         tally = Tally(runs, out)
         tally.skip_finished(runs)
@@ -699,8 +627,8 @@ def run_compare_ray(args: argparse.Namespace) -> int:
                 file=sys.stderr,
                 flush=True,
             )
-        (out / "logs").mkdir(parents=True, exist_ok=True)
-        lock = compare._lock(out)
+        layout.sweep_logs(out).mkdir(parents=True, exist_ok=True)
+        lock = layout.lock_sweep(out)
         try:
             return Sweep(args, runs, todo, out, opts).run()
         finally:
@@ -723,16 +651,15 @@ class Sweep:
         opts: dict[str, Any],
     ) -> None:
         self.args, self.runs, self.out, self.opts = args, runs, out, opts
-        self.logs = out / "logs"
         self.tally = Tally(runs, out)
         self.pending = list(todo)
         self.states = {p.folder.name: RunState(p) for p in todo}
         self.running: dict[str, RunState] = {}
         self.token = uuid.uuid4().hex
-        self.marker = f".ray-shared-{self.token[:12]}"
+        self.marker = layout.shared_marker(self.token)
         self.config_toml = Path(args.config).read_bytes() if args.config is not None else None
         self.last_progress = time.monotonic()
-        self.start = {p.folder.name: compare.resume_step(p.folder) for p in todo}
+        self.start = {p.folder.name: layout.resume_step(p.folder) for p in todo}
         self.projected = False
         self.total = sum(p.total_steps - self.start[p.folder.name] for p in todo)
 
@@ -742,8 +669,8 @@ class Sweep:
         config = CONFIG if args.config is not None else None
         return {
             "name": p.folder.name,
-            "new_args": compare.train_args(p, args, threads, RUN, config, state="new"),
-            "resume_args": compare.train_args(p, args, threads, RUN, config, state="unfinished"),
+            "new_args": planning.train_args(p, args, threads, RUN, config, state="new"),
+            "resume_args": planning.train_args(p, args, threads, RUN, config, state="unfinished"),
             "threads": threads,
             "config_toml": self.config_toml,
             "out": str(self.out.resolve()),
@@ -767,12 +694,17 @@ class Sweep:
     # ---------------------------------------------------------------- events
     def _on_hello(self, st: RunState, attempt: str, info: dict[str, Any]) -> None:
         folder = st.p.folder
-        ckpts = _checkpoints(folder)
-        from_step = _checkpoint_step(ckpts[-1]) if ckpts else 0
+        ckpts = checkpoint_names(folder)
+        from_step = layout.checkpoint_step(ckpts[-1]) if ckpts else 0
         if st.attempts and not st.attempts[-1].get("ended"):
             st.attempts[-1]["ended"] = "its worker process or node was lost"
         st.attempts.append(
-            {"id": attempt, "node": info["node"], "from_step": from_step, "mode": info["mode"]}
+            {
+                "id": attempt,
+                "node": info["node"],
+                "from_step": from_step,
+                "mode": info["mode"],
+            }
         )
         st.progress = {"steps": from_step}
         if st.started is None:
@@ -781,11 +713,14 @@ class Sweep:
             st.snapshot = ray.put(folder_snapshot(folder))
         else:
             st.snapshot = None
-        ray.get(self.hub.fulfil.remote(st.name, attempt, [st.snapshot]), timeout=CALL_TIMEOUT_S)
+        ray.get(
+            self.hub.fulfil.remote(st.name, attempt, [st.snapshot]),
+            timeout=CALL_TIMEOUT_S,
+        )
         n = len(st.attempts)
         if n > 1:
             what = f"retry {n - 1}: resuming from step {from_step:,}"
-        elif from_step or (folder / "config.json").is_file():
+        elif from_step or layout.is_run_folder(folder):
             what = f"resuming from step {from_step:,}"
         else:
             what = "new"
@@ -797,9 +732,9 @@ class Sweep:
             return
         st.snapshot = None  # the task has its folder: the driver's copy may go
         if "files" in bundle:
-            write_files(st.p.folder, bundle["files"], bundle.get("checkpoints"))
+            write_files(st.p.folder, bundle["files"], bundle.get("kept"))
         if bundle.get("log"):
-            append_bytes(self.logs / f"{st.name}.log", bundle["log"])
+            append_bytes(layout.sweep_log(self.out, st.name), bundle["log"])
         st.progress = bundle.get("progress") or st.progress
         if bundle.get("died"):
             st.attempts[-1]["ended"] = bundle["died"]
@@ -834,14 +769,18 @@ class Sweep:
             try:
                 result = ray.get(ref, timeout=CALL_TIMEOUT_S)
                 rc = result["returncode"]
-                why = compare._last_line(self.logs / f"{st.name}.log")
+                why = planning.last_line(layout.sweep_log(self.out, st.name))
                 st.outcome = (rc == 0, why, f"exit {rc}")
             except ray.exceptions.TaskCancelledError:
                 st.outcome = (False, "cancelled", "cancelled")
             except ray.exceptions.RayTaskError as e:
                 cause = getattr(e, "cause", None) or e
                 text = str(cause).strip().splitlines()
-                st.outcome = (False, text[-1] if text else type(cause).__name__, "task failed")
+                st.outcome = (
+                    False,
+                    text[-1] if text else type(cause).__name__,
+                    "task failed",
+                )
             except ray.exceptions.RayError as e:
                 text = str(e).strip().splitlines()
                 first = text[0][:200] if text else ""
@@ -889,8 +828,8 @@ class Sweep:
         rate = sum(st.progress.get("steps_per_s") or 0 for st in self.running.values()) or None
         if rate and not self.projected:
             self.projected = True
-            print(compare.projection_line(done, self.total, rate), flush=True)
-        print(compare.job_line(done, self.total, rate), flush=True)
+            print(projection_line(done, self.total, rate), flush=True)
+        print(job_line(done, self.total, rate), flush=True)
         waiting = 0
         for st in sorted(self.running.values(), key=lambda s: s.p.label):
             if not st.attempts:
@@ -908,20 +847,24 @@ class Sweep:
             line += f" [{st.attempts[-1]['node']}" + (f", attempt {n}]" if n > 1 else "]")
             print(line, flush=True)
         if waiting or self.pending:
-            print(f"  {waiting + len(self.pending)} run(s) waiting for a free node", flush=True)
+            print(
+                f"  {waiting + len(self.pending)} run(s) waiting for a free node",
+                flush=True,
+            )
 
     # ---------------------------------------------------------------- the loop
     def run(self) -> int:
         driver_node = ray.get_runtime_context().get_node_id()
         strategy = NodeAffinitySchedulingStrategy(node_id=driver_node, soft=True)
         self.hub = Hub.options(scheduling_strategy=strategy).remote()
-        for old in self.logs.glob(".ray-shared-*"):  # of a compare killed before its end
+        # Markers of a compare killed before its end.
+        for old in layout.shared_markers(self.out):
             old.unlink(missing_ok=True)
-        marker = self.logs / self.marker
+        marker = layout.sweep_logs(self.out) / self.marker
         if self.opts["transfer"] != "stream":
             atomic_write_bytes(marker, self.token.encode())
         self.tally.skip_finished(self.runs)
-        previous = signal.signal(signal.SIGTERM, compare._raise_interrupt)
+        previous = signal.signal(signal.SIGTERM, planning.raise_interrupt)
         try:
             while self.pending or self.running:
                 cap = self.opts["max_concurrent"] or len(self.pending) + len(self.running)

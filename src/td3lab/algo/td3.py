@@ -1,0 +1,122 @@
+"""The TD3 update (Fujimoto et al., 2018, Algorithm 1) in plain eager PyTorch: the reference.
+
+DDPG is the same update with one critic, a policy delay of 1 and no target smoothing, as
+in Stable-Baselines3; N critics are one ensemble. `fast` runs these functions compiled
+and in bfloat16, with its own Adam, and is tested against them; nothing here knows it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+
+from td3lab.algo.networks import Actor, Critics
+from td3lab.config import Config
+
+# Takes a loss and moves its parameters one optimizer step down its gradient.
+Minimize = Callable[[torch.Tensor], None]
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor
+
+
+class Networks(NamedTuple):
+    actor: Actor
+    critics: Critics
+    actor_target: Actor
+    critics_target: Critics
+
+
+def td_target(
+    nets: Networks,
+    cfg: Config,
+    rewards: torch.Tensor,
+    next_obs: torch.Tensor,
+    terminated: torch.Tensor,
+    noise: torch.Tensor | None,
+) -> torch.Tensor:
+    """y = r + γ (1 − terminated) min_i Q'_i(s', clip(μ'(s') + clip(σε, −c, c), −1, 1)),
+    with ε the standard normal draws `noise` (None: no smoothing)."""
+    next_actions = nets.actor_target(next_obs)
+    if noise is not None:
+        clip = cfg.target_noise_clip
+        noise = (noise * cfg.target_policy_noise).clamp(-clip, clip)
+        next_actions = (next_actions + noise).clamp(-1.0, 1.0)
+    target_q = nets.critics_target(next_obs, next_actions).min(dim=0).values
+    return rewards + cfg.gamma * (1.0 - terminated) * target_q
+
+
+def critic_loss(
+    nets: Networks, obs: torch.Tensor, actions: torch.Tensor, y: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Σ_i mean_b (Q_i(s, a) − y)², and the critics' estimates `[N, B]`."""
+    q = nets.critics(obs, actions, batch_stats=True)
+    return ((q - y) ** 2).mean(dim=1).sum(), q
+
+
+def actor_loss(nets: Networks, obs: torch.Tensor) -> torch.Tensor:
+    """−mean_b Q_1(s, μ(s)), with gradients to the actor's weights only."""
+    action = nets.actor(obs, batch_stats=True)
+    return -nets.critics.q1(obs, action, detach_params=True, batch_stats=False).mean()
+
+
+@torch.no_grad()
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """θ' ← τθ + (1 − τ)θ' for parameters; buffers (running statistics) are copied."""
+    for t, s in zip(target.parameters(), source.parameters(), strict=True):
+        t.lerp_(s, tau)
+    for t, s in zip(target.buffers(), source.buffers(), strict=True):
+        t.copy_(s)
+
+
+def update_critics(
+    nets: Networks,
+    cfg: Config,
+    batch: Batch,
+    noise: torch.Tensor | None,
+    minimize: Minimize,
+) -> torch.Tensor:
+    """One critic step; returns (loss, mean Q, critic disagreement) for the logs."""
+    # Target: smoothed target action, min over all target critics, no bootstrap past a terminal.
+    with torch.no_grad():
+        y = td_target(nets, cfg, batch.rewards, batch.next_obs, batch.terminated, noise)
+
+    # Critics: sum over critics of each one's mean squared error to y (batch norm trains).
+    loss, q = critic_loss(nets, batch.obs, batch.actions, y)
+    q = q.detach()
+    disagreement = q.std(dim=0).mean() if q.shape[0] > 1 else torch.zeros_like(q[0, 0])
+    stats = torch.stack([loss.detach(), q.mean(), disagreement])
+    minimize(loss)
+    return stats
+
+
+def update_actor_and_targets(
+    nets: Networks, cfg: Config, obs: torch.Tensor, minimize: Minimize
+) -> torch.Tensor:
+    """One actor step, then the soft update of both targets; returns the actor loss."""
+    # Actor: maximise Q_1(s, μ(s)); the critic is only differentiated through, not trained.
+    loss = actor_loss(nets, obs)
+    minimize(loss)
+
+    # Targets: Polyak average of the weights, copy of the batch-norm statistics.
+    soft_update(nets.actor_target, nets.actor, cfg.tau)
+    soft_update(nets.critics_target, nets.critics, cfg.tau)
+    return loss.detach()
+
+
+def minimize_with(optimizer: torch.optim.Optimizer) -> Minimize:
+    """The eager optimizer step: gradients by backward, then `optimizer.step()`."""
+
+    def minimize(loss: torch.Tensor) -> None:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return minimize

@@ -1,0 +1,248 @@
+"""The run folder's format (docs/run-folder.md): every file name, the CSV headers, run.json,
+the finished rule, the locks. The trainer, compare's executors and the report all reach a
+run folder through this module; no other module spells a file name.
+
+No torch here: compare and its progress lines import this module, and must start fast.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from td3lab.errors import UsageError
+from td3lab.runfolder.files import last_row, write_json
+from td3lab.text import number
+
+CONFIG = "config.json"
+STATUS = "run.json"
+LOCK = ".lock"
+TENSORBOARD = "tb"
+CHECKPOINTS = "checkpoints"
+BEST = "best.safetensors"
+DAMAGED_SUFFIX = ".damaged"  # a checkpoint set aside by resume (docs/checkpoints.md)
+CHECKPOINT_NAME = re.compile(r"^step-(\d+)\.safetensors$")
+
+# The three metric logs, `NAME.csv`, and their headers.
+LOGS: dict[str, list[str]] = {
+    "episodes": ["step", "episode", "return", "length", "exploration_sigma", "wall_time"],
+    "evals": [
+        "step", "return_mean", "return_std", "return_min", "return_max", "length_mean",
+        "q_estimate", "q_min_estimate", "discounted_return", "wall_time",
+    ],
+    "train": [
+        "step", "updates", "critic_loss", "actor_loss", "q_mean", "critic_disagreement",
+        "updates_per_s", "wall_time",
+    ],
+}  # fmt: skip
+STATUSES = ("running", "finished", "interrupted", "failed")
+
+# What compare keeps beside the run folders under --out.
+SWEEP_LOGS = "logs"
+SWEEP_LOCK = "compare.lock"
+
+
+def log_path(run: Path, name: str) -> Path:
+    """`episodes`, `evals` or `train`: the CSV's path."""
+    return Path(run) / f"{name}.csv"
+
+
+def checkpoint_name(step: int) -> str:
+    return f"step-{step:09d}.safetensors"
+
+
+def checkpoint_step(name: str) -> int | None:
+    """The step in a checkpoint's file name, None for any other name."""
+    m = CHECKPOINT_NAME.match(name)
+    return int(m.group(1)) if m else None
+
+
+def checkpoint_dir(run: Path) -> Path:
+    return Path(run) / CHECKPOINTS
+
+
+def list_checkpoints(run: Path) -> list[Path]:
+    """Complete checkpoints of a run, oldest first (temporary files are never listed)."""
+    folder = checkpoint_dir(run)
+    if not folder.is_dir():
+        return []
+    found = [(s, p) for p in folder.iterdir() if (s := checkpoint_step(p.name)) is not None]
+    return [p for _, p in sorted(found)]
+
+
+def resume_step(run: Path) -> int:
+    """The step a run carries on from: its latest checkpoint's (0 without one). Read from
+    the file names alone: the rows after it are written again."""
+    found = list_checkpoints(run)
+    return checkpoint_step(found[-1].name) if found else 0  # type: ignore[return-value]
+
+
+def set_aside(path: Path) -> str:
+    """Rename a damaged checkpoint out of the way; its new name."""
+    target = path.with_name(path.name + DAMAGED_SUFFIX)
+    path.rename(target)
+    return target.name
+
+
+def is_set_aside(name: str) -> bool:
+    return name.endswith(DAMAGED_SUFFIX)
+
+
+def stale_temporaries(run: Path) -> Iterator[Path]:
+    """Temporary files of writes a kill interrupted (`files.atomic_path` names them)."""
+    for folder in (Path(run), checkpoint_dir(run)):
+        if folder.is_dir():
+            yield from folder.glob(".*.tmp")
+
+
+def is_run_folder(path: Path) -> bool:
+    return (Path(path) / CONFIG).is_file()
+
+
+def find_run_folders(root: Path) -> list[Path]:
+    """Run folders at any depth under `root`, but not inside another run folder."""
+    runs = sorted(p.parent for p in Path(root).rglob(CONFIG) if p.is_file())
+    return [r for r in runs if not any(o in r.parents for o in runs)]
+
+
+def read_config(run: Path) -> dict[str, Any]:
+    """config.json as a dict: one UsageError for a missing, unreadable or foreign file."""
+    path = Path(run) / CONFIG
+    try:
+        values = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"{run} is not a td3lab run folder (no {CONFIG})") from None
+    except IsADirectoryError:
+        raise UsageError(f"{path} is a folder, not a config file") from None
+    except (
+        ValueError,
+        RecursionError,
+    ) as e:  # JSONDecodeError and UnicodeDecodeError too
+        raise UsageError(f"{path} is not valid JSON ({str(e)[:80]})") from None
+    except OSError as e:
+        raise UsageError(f"{path} cannot be read ({e.strerror})") from None
+    if not isinstance(values, dict):
+        raise UsageError(f"{path} is not a JSON object, so it holds no config")
+    return values
+
+
+def write_config(run: Path, values: dict[str, Any]) -> None:
+    write_json(Path(run) / CONFIG, values)
+
+
+@dataclass
+class Status:
+    """run.json as read: its values, or why there are none (`problem`)."""
+
+    values: dict[str, Any] | None
+    problem: str | None = None
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return (self.values or {}).get(key, default)
+
+    @property
+    def state(self) -> str:
+        """running, finished, interrupted or failed; `no run.json` or `unknown` otherwise."""
+        if self.values is None:
+            return "no run.json"
+        return str(self.values.get("status", "unknown"))
+
+    @property
+    def steps_done(self) -> int | None:
+        steps = self.get("steps_done")
+        return steps if isinstance(steps, int) and not isinstance(steps, bool) else None
+
+    def finished(self, total_steps: Any) -> bool:
+        """The one rule: run.json says finished, at exactly the config's total_steps."""
+        return (
+            self.state == "finished"
+            and isinstance(total_steps, int)
+            and self.steps_done == total_steps
+        )
+
+
+def read_status(run: Path) -> Status:
+    path = Path(run) / STATUS
+    try:
+        values = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return Status(None, f"no {STATUS}")
+    except (OSError, ValueError, RecursionError):
+        return Status(None, f"{STATUS} is not valid JSON")
+    if not isinstance(values, dict):
+        return Status(None, f"{STATUS} is not a JSON object")
+    return Status(values)
+
+
+def write_status(run: Path, values: dict[str, Any]) -> None:
+    if values.get("status") not in STATUSES:
+        raise ValueError(f"run.json status {values.get('status')!r} is not one of {STATUSES}")
+    write_json(Path(run) / STATUS, values)
+
+
+def read_progress(run: Path) -> dict[str, Any]:
+    """Steps done, and the last evaluation, from what a training has written so far (it
+    may be writing still)."""
+    steps = 0
+    for name in ("episodes", "train"):
+        row = last_row(log_path(run, name))
+        if row and number(row.get("step")) is not None:
+            steps = max(steps, int(number(row["step"]) or 0))
+    done = read_status(run).steps_done
+    if done is not None:
+        steps = max(steps, done)
+    row = last_row(log_path(run, "evals"))
+    return {
+        "steps": steps,
+        "eval": number(row.get("return_mean")) if row else None,
+        "eval_step": int(number(row.get("step")) or 0) if row else None,
+    }
+
+
+def _exclusive(path: Path, mode: str, busy: str) -> IO[str]:
+    handle = open(path, mode)  # noqa: SIM115 - kept open: the lock lives as long as the file
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise UsageError(busy) from None
+    return handle
+
+
+def lock_run(run: Path) -> IO[str]:
+    """An exclusive lock on a run folder, held while it trains: a second trainer would
+    interleave rows and checkpoints."""
+    return _exclusive(Path(run) / LOCK, "a", f"{run} is being trained by another process")
+
+
+def sweep_logs(out: Path) -> Path:
+    """The folder of compare's per-run logs under --out."""
+    return Path(out) / SWEEP_LOGS
+
+
+def sweep_log(out: Path, run_name: str) -> Path:
+    return sweep_logs(out) / f"{run_name}.log"
+
+
+def shared_marker(token: str) -> str:
+    """The name of the file by which a Ray task tells that its node sees --out (in the
+    sweep's logs folder)."""
+    return f".ray-shared-{token[:12]}"
+
+
+def shared_markers(out: Path) -> Iterator[Path]:
+    """Markers that an earlier compare, killed before its end, left behind."""
+    return sweep_logs(out).glob(".ray-shared-*")
+
+
+def lock_sweep(out: Path) -> IO[str]:
+    """An exclusive lock on compare's --out: two compares resuming the same run would both
+    write it. The logs folder must exist."""
+    return _exclusive(
+        sweep_logs(out) / SWEEP_LOCK, "w", f"another td3lab compare is running on {out}"
+    )

@@ -1,0 +1,329 @@
+"""Planning a sweep (`td3lab compare`): which runs, what each run folder holds now, and
+the `td3lab train` command that trains or resumes each. The executors (`local`, `ray`)
+import this module and never each other."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from td3lab.config import flatten
+from td3lab.errors import UsageError
+from td3lab.runfolder import layout
+
+# How a run is trained: `td3lab train` in a fresh interpreter. Tests point this elsewhere.
+TRAIN_COMMAND = [sys.executable, "-m", "td3lab", "train"]
+DEFAULT_PROGRESS_S = 60.0
+
+
+@dataclass
+class Planned:
+    """One run of the comparison and what its folder holds now."""
+
+    algo: str
+    seed: int
+    grid: list[tuple[str, str]]  # (field, value as given on the command line)
+    folder: Path
+    config: dict[str, Any]
+    state: str = "new"  # new, finished or unfinished
+
+    @property
+    def label(self) -> str:
+        grid = f" ({', '.join(f'{k}={v}' for k, v in self.grid)})" if self.grid else ""
+        return f"{self.algo}{grid} seed {self.seed}"
+
+    @property
+    def total_steps(self) -> int:
+        total = self.config.get("total_steps", 0)
+        return total if isinstance(total, int) else 0
+
+    @property
+    def sets(self) -> list[str]:
+        return [f"{k}={v}" for k, v in self.grid]
+
+
+def cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def split_values(text: str) -> list[str]:
+    """Split `v1,v2,...` on the commas that are not inside [...], {...} or quotes."""
+    values, depth, quote, current = [], 0, "", []
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            values.append("".join(current).strip())
+            current = []
+            continue
+        current.append(ch)
+    values.append("".join(current).strip())
+    return values
+
+
+def parse_grid(items: list[str], sets: list[str]) -> list[tuple[str, list[str]]]:
+    """`--grid FIELD=v1,v2` options as (field, [values]), rejecting what cannot be crossed."""
+    grid: list[tuple[str, list[str]]] = []
+    set_fields = {s.split("=", 1)[0].strip() for s in sets}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep or not name or not raw.strip():
+            raise UsageError(f"--grid expects FIELD=v1,v2,..., got '{item}'")
+        if name in ("algo", "seed"):
+            raise UsageError(f"--grid {name}: use --{name}s for that")
+        if name in (g[0] for g in grid):
+            raise UsageError(f"--grid {name} is given twice")
+        if name in set_fields:
+            raise UsageError(f"'{name}' is in both --set and --grid")
+        values = split_values(raw)
+        if any(not v for v in values):
+            raise UsageError(f"--grid {name}: empty value in '{raw}'")
+        if len(set(values)) != len(values):
+            raise UsageError(f"--grid {name}: a value is repeated in '{raw}'")
+        grid.append((name, values))
+    return grid
+
+
+def parse_seeds(text: str) -> list[int]:
+    """`0,1,2` or `0-4` (inclusive) or a mix; seeds are non-negative and distinct."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part[1:]:
+                lo, hi = part.split("-", 1)
+                seeds += range(int(lo), int(hi) + 1)
+            else:
+                seeds.append(int(part))
+        except ValueError:
+            raise UsageError(f"--seeds expects numbers like 0,1,2 or 0-4, got '{text}'") from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise UsageError(f"--seeds expects non-negative seeds, got '{text}'")
+    if len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds repeats a seed: '{text}'")
+    return seeds
+
+
+def _slug(value: str) -> str:
+    text = value.strip().strip("[]").replace(",", "-").replace(" ", "")
+    return "".join(c if c.isalnum() or c in "._+-" else "_" for c in text) or "_"
+
+
+def folder_name(algo: str, grid: list[tuple[str, str]], seed: int) -> str:
+    """`td3-3c__seed0`, or with grid values `td3__actor_lr=0.0003__seed0`."""
+    return "__".join([algo, *(f"{k}={_slug(v)}" for k, v in grid), f"seed{seed}"])
+
+
+def _crossed(grid: list[tuple[str, list[str]]]) -> list[list[tuple[str, str]]]:
+    combos: list[list[tuple[str, str]]] = [[]]
+    for name, values in grid:
+        combos = [c + [(name, v)] for c in combos for v in values]
+    return combos
+
+
+def plan(args: argparse.Namespace) -> list[Planned]:
+    """Every run of the comparison, each config resolved (so validated) before any starts."""
+    from td3lab.config import PRESETS, resolve
+
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    if not algos:
+        raise UsageError("--algos names no preset")
+    unknown = [a for a in algos if a not in PRESETS]
+    if unknown:
+        raise UsageError(
+            f"unknown preset(s) {', '.join(unknown)} (choose from {', '.join(PRESETS)})"
+        )
+    if len(set(algos)) != len(algos):
+        raise UsageError("--algos repeats a preset")
+    seeds = parse_seeds(args.seeds)
+    grid = parse_grid(args.grid, args.sets)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; name a folder for the run folders")
+    planned, names = [], set()
+    for algo in algos:
+        for combo in _crossed(grid):
+            for seed in seeds:
+                cfg = resolve(
+                    algo=algo,
+                    config_file=args.config,
+                    sets=[*args.sets, *(f"{k}={v}" for k, v in combo)],
+                    env_id=args.env_id,
+                    seed=seed,
+                    total_steps=args.total_steps,
+                    device=getattr(args, "device", None),
+                )
+                name = folder_name(algo, combo, seed)
+                if name in names:
+                    raise UsageError(f"two grid values give the same run folder name '{name}'")
+                names.add(name)
+                planned.append(Planned(algo, seed, combo, out / name, _json(cfg.to_dict())))
+    for p in planned:
+        p.state = _folder_state(p)
+    return planned
+
+
+def config_warnings(runs: list[Planned]) -> list[str]:
+    """Each config warning (`config.warnings_for`) once, with how many runs it concerns."""
+    from td3lab.config import from_dict, warnings_for
+
+    found: dict[str, int] = {}
+    for p in runs:
+        for w in warnings_for(from_dict(p.config)):
+            found[w] = found.get(w, 0) + 1
+    return [f"{w} ({n} of {len(runs)} runs)" for w, n in found.items()]
+
+
+def plan_line(runs: list[Planned], out: Path) -> str:
+    """`td3lab compare: 15 run(s) into OUT: 3 finished, 1 unfinished, 11 new`."""
+    counts = {s: sum(p.state == s for p in runs) for s in ("finished", "unfinished", "new")}
+    return (
+        f"td3lab compare: {len(runs)} run(s) into {out}: {counts['finished']} finished, "
+        f"{counts['unfinished']} unfinished, {counts['new']} new"
+    )
+
+
+def print_plan(runs: list[Planned]) -> None:
+    """What --dry-run prints: each run, its state and its folder."""
+    for p in runs:
+        print(f"  {p.label}: {p.state} -> {p.folder}")
+
+
+def print_warnings(runs: list[Planned]) -> None:
+    for warning in config_warnings(runs):
+        print(f"td3lab compare: warning: {warning}", file=sys.stderr, flush=True)
+
+
+def _json(value: Any) -> Any:
+    """The value as config.json stores it (tuples become lists, and so on)."""
+    return json.loads(json.dumps(value))
+
+
+def _folder_state(p: Planned) -> str:
+    folder = p.folder
+    if not folder.exists() or (folder.is_dir() and not any(folder.iterdir())):
+        return "new"
+    if not folder.is_dir():
+        raise UsageError(f"{folder} exists and is not a folder")
+    if not layout.is_run_folder(folder):
+        raise UsageError(
+            f"{folder} exists but holds no {layout.CONFIG}: not a run folder; move it away"
+        )
+    try:
+        existing = layout.read_config(folder)
+    except UsageError as e:
+        raise UsageError(f"{e}; move the folder away") from None
+    old, new = flatten(existing), flatten(p.config)
+    # Only fields both know are compared, so that a td3lab that adds a field can still resume.
+    for key in sorted(old.keys() & new.keys()):
+        if old[key] != new[key]:
+            raise UsageError(
+                f"{folder} holds a run with {key}={json.dumps(old[key])}, this comparison asks "
+                f"for {json.dumps(new[key])}; use another --out or move the folder away"
+            )
+    finished = layout.read_status(folder).finished(p.config.get("total_steps"))
+    return "finished" if finished else "unfinished"
+
+
+def train_args(
+    p: Planned,
+    args: argparse.Namespace,
+    threads: int,
+    folder: Path | str | None = None,
+    config: Path | str | None = None,
+    state: str | None = None,
+) -> list[str]:
+    """The arguments of `td3lab train` for this run (after `train`). `folder`, `config` and
+    `state` stand in for the run folder, the --config file and the folder's state where the
+    run trains somewhere else (a Ray node); by default they are this machine's."""
+    folder = p.folder if folder is None else folder
+    config = args.config if config is None else config
+    common = ["--threads", str(threads), "--no-progress"]
+    if (state or p.state) == "unfinished":
+        # The folder's config.json is the config; train refuses any other option with it
+        # but --env, which a module:Env id needs (the user's word, not the folder's).
+        env = ["--env", args.env_id] if args.env_id is not None else []
+        return ["--resume", str(folder), *env, *common]
+    argv = ["--algo", p.algo, "--seed", str(p.seed), "--out", str(folder)]
+    if config is not None:
+        argv += ["--config", str(config)]
+    if args.env_id is not None:
+        argv += ["--env", args.env_id]
+    if args.total_steps is not None:
+        argv += ["--total-steps", str(args.total_steps)]
+    if getattr(args, "device", None) is not None:
+        argv += ["--device", args.device]
+    for item in [*args.sets, *p.sets]:
+        argv += ["--set", item]
+    return argv + common
+
+
+def train_argv(p: Planned, args: argparse.Namespace, threads: int) -> list[str]:
+    return [*TRAIN_COMMAND, *train_args(p, args, threads)]
+
+
+def child_env(threads: int) -> dict[str, str]:
+    env = dict(os.environ)
+    # Every thread pool of the child, not only PyTorch's intra-op one, gets the same limit.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        env[var] = str(threads)
+    # The child must import the same td3lab as this process, installed or not.
+    src = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join([src, *filter(None, [env.get("PYTHONPATH")])])
+    return env
+
+
+def last_line(path: Path) -> str:
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1][:200] if lines else ""
+
+
+def threads_per_run(args: argparse.Namespace, cores: int, workers: int) -> int:
+    """Threads per training: --threads, else the cores split among the workers that run."""
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    if args.workers > cores:
+        raise UsageError(
+            f"--workers {args.workers} exceeds the {cores} CPU core(s) this process may use"
+        )
+    if args.threads is None:
+        return max(1, cores // workers)
+    if args.threads < 1:
+        raise UsageError("--threads must be at least 1")
+    if args.workers * args.threads > cores:
+        raise UsageError(
+            f"--workers {args.workers} × --threads {args.threads} exceeds the {cores} CPU "
+            "core(s); oversubscribed trainings run many times slower"
+        )
+    return args.threads
+
+
+def progress_every(args: argparse.Namespace) -> float:
+    every = getattr(args, "progress_every", None)
+    every = DEFAULT_PROGRESS_S if every is None else every
+    if not (math.isfinite(every) and every >= 0):
+        raise UsageError("--progress-every must be a number of seconds, 0 or more")
+    return every
+
+
+def raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt

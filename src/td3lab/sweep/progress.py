@@ -1,0 +1,214 @@
+"""What a sweep shows while it runs and when it ends, for either executor: the job's and
+each run's progress, one line per run as it ends, and the summary."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from td3lab.runfolder import layout
+from td3lab.sweep.plan import Planned
+from td3lab.text import duration
+
+
+def _steps(p: Planned) -> str:
+    done = layout.read_status(p.folder).get("steps_done", 0)
+    total = p.config.get("total_steps", "?")
+    return f"{done:,}/{total:,}" if isinstance(done, int) and isinstance(total, int) else "?"
+
+
+class JobProgress:
+    """What a long comparison shows while it runs: for each running run its steps, steps/s,
+    last evaluation and ETA, and for the whole job the steps done, the rate and the ETA.
+    A bar on a terminal; otherwise (a log, `make train > job.log`) one block of lines
+    every `every` seconds. Rates are measured from what each run has written so far."""
+
+    def __init__(self, runs: list[Planned], every: float) -> None:
+        self.every = every
+        self.todo = [p for p in runs if p.state != "finished"]
+        self.start = {p.folder: layout.resume_step(p.folder) for p in self.todo}
+        self.total = sum(p.total_steps - self.start[p.folder] for p in self.todo)
+        # (time, steps) of each run when first seen and when first seen to have moved on
+        self.seen: dict[Path, tuple[float, int]] = {}
+        self.moving: dict[Path, tuple[float, int]] = {}
+        self.job_first: tuple[float, int] | None = None  # (time, steps) of the job's first step
+        self.last = time.monotonic()
+        self.projected = False
+        self.bar = None
+        if every > 0 and sys.stdout.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=self.total,
+                unit="step",
+                dynamic_ncols=True,
+                smoothing=0.1,
+                file=sys.stdout,
+            )
+
+    def _run(self, p: Planned, now: float) -> dict[str, Any]:
+        """A run's progress; its rate from the first step it was seen to take (so that the
+        start of a process, its imports and compiling, do not count as training)."""
+        progress = layout.read_progress(p.folder)
+        first = self.seen.setdefault(p.folder, (now, progress["steps"]))
+        if progress["steps"] != first[1] and p.folder not in self.moving:
+            self.moving[p.folder] = (now, progress["steps"])
+        since, base = self.moving.get(p.folder, (now, progress["steps"]))
+        done = progress["steps"] - base
+        progress["steps_per_s"] = done / (now - since) if done > 0 and now > since else None
+        return progress
+
+    def tick(self, running: list[Planned]) -> None:
+        """Called from the loop; draws when the interval has passed (a bar: every second).
+        What the runs write is read as it is being written: nothing it holds may stop the
+        job, so a row that cannot be read shows as no progress."""
+        try:
+            self._tick(running)
+        except Exception:  # noqa: BLE001 - a display, never a reason to abandon trainings
+            pass
+
+    def _tick(self, running: list[Planned]) -> None:
+        """The job's rate is over the whole job so far, starts and evaluations included."""
+        now = time.monotonic()
+        interval = 1.0 if self.bar is not None else self.every
+        if not self.every or now - self.last < interval:
+            return
+        self.last = now
+        states = {p.folder: self._run(p, now) for p in running}
+        steps = {
+            p.folder: (states.get(p.folder) or layout.read_progress(p.folder))["steps"]
+            for p in self.todo
+        }
+        done = sum(max(0, steps[p.folder] - self.start[p.folder]) for p in self.todo)
+        if done and self.job_first is None:
+            self.job_first = (now, done)
+        rate = None
+        if self.job_first is not None and now > self.job_first[0] and done > self.job_first[1]:
+            rate = (done - self.job_first[1]) / (now - self.job_first[0])
+        measured = now - self.job_first[0] if self.job_first else 0.0
+        if rate and not self.projected and measured >= min(30.0, 2 * self.every):
+            self.projected = True
+            self.say(projection_line(done, self.total, rate))
+        runs = [self._line(p, states[p.folder]) for p in running]
+        if self.bar is not None:
+            self.bar.n = min(done, self.total)
+            self.bar.set_postfix_str(" | ".join(runs), refresh=False)
+            self.bar.refresh()
+            return
+        print(job_line(done, self.total, rate), flush=True)
+        for line in runs:
+            print(f"  {line}", flush=True)
+
+    @staticmethod
+    def _line(p: Planned, s: dict[str, Any]) -> str:
+        total, rate = p.total_steps, s["steps_per_s"]
+        line = f"{p.label}: {s['steps']:,}/{total:,} steps"
+        line += f", {rate:,.0f} steps/s" if rate else ", — steps/s"
+        if s["eval"] is not None:
+            line += f", last eval {s['eval']:.1f} at step {s['eval_step']:,}"
+        else:
+            line += ", no evaluation yet"
+        eta = (total - s["steps"]) / rate if rate else None
+        return f"{line}, ETA {duration(eta)}"
+
+    def say(self, text: str) -> None:
+        """A line that must not be drawn over by the bar."""
+        if self.bar is not None:
+            self.bar.write(text, file=sys.stdout)
+        else:
+            print(text, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def job_line(done: int, total: int, rate: float | None) -> str:
+    """`progress: 12,000/3,000,000 steps (0.4%), 395 steps/s, ETA 2 h 06 min`."""
+    share = f"{100 * done / total:.1f}%" if total else "—"
+    line = f"progress: {done:,}/{total:,} steps ({share})"
+    line += f", {rate:,.0f} steps/s" if rate else ", — steps/s"
+    eta = (total - done) / rate if rate else None
+    return f"{line}, ETA {duration(eta)}"
+
+
+def projection_line(done: int, total: int, rate: float) -> str:
+    """Said once, at the job's first measured rate: how long the whole job will take."""
+    return (
+        f"td3lab compare: projected total {duration(total / rate)} for {total:,} steps at "
+        f"the first measured {rate:,.0f} steps/s; ETA now {duration((total - done) / rate)}"
+    )
+
+
+class Tally:
+    """What became of each run: one line as each ends, then the summary and exit status."""
+
+    def __init__(self, runs: list[Planned], out: Path) -> None:
+        self.total = len(runs)
+        self.out = out
+        self.out = out
+        self.done = 0
+        self.results: dict[str, list[Planned]] = {
+            "finished": [],
+            "skipped": [],
+            "stopped": [],
+            "failed": [],
+        }
+        self.notes: list[str] = []  # extra summary lines (the Ray backend's retries)
+        self.say = lambda text: print(text, flush=True)  # a progress bar's, while there is one
+
+    def report(self, p: Planned, text: str) -> None:
+        self.done += 1
+        self.say(f"[{self.done}/{self.total}] {p.label}: {text}")
+
+    def skip_finished(self, runs: list[Planned]) -> None:
+        for p in runs:
+            if p.state == "finished":
+                self.results["skipped"].append(p)
+                self.report(p, f"already finished ({_steps(p)} steps), skipped")
+
+    def ended(
+        self,
+        p: Planned,
+        ok: bool,
+        elapsed: str,
+        why: str,
+        exit_text: str,
+        suffix: str = "",
+    ) -> None:
+        """Judge a run that ended by its run.json, as `td3lab train` left it."""
+        status = layout.read_status(p.folder)
+        if ok and status.get("status") == "finished":
+            self.results["finished"].append(p)
+            self.report(p, f"finished ({_steps(p)} steps) in {elapsed}{suffix}")
+        elif status.get("status") == "interrupted":
+            # Stopped by a signal after a checkpoint: the next compare resumes it.
+            self.results["stopped"].append(p)
+            self.report(p, f"stopped by a signal at {_steps(p)} steps after {elapsed}{suffix}")
+        else:
+            self.results["failed"].append(p)
+            log = layout.sweep_log(self.out, p.folder.name)
+            self.report(
+                p,
+                f"FAILED ({exit_text}, {status.get('status', 'no run.json')}, "
+                f"{_steps(p)} steps) after {elapsed}{suffix}: {why} [log: {log}]",
+            )
+
+    def summary(self) -> int:
+        r = self.results
+        print(
+            f"td3lab compare: {len(r['finished'])} trained, {len(r['skipped'])} skipped "
+            f"(already finished), {len(r['stopped'])} stopped, {len(r['failed'])} failed",
+            flush=True,
+        )
+        for line in self.notes:
+            print(f"  {line}")
+        for p in r["failed"]:
+            log = layout.sweep_log(self.out, p.folder.name)
+            print(f"  failed: {p.label} -> {p.folder} (log: {log})")
+        if r["stopped"] or r["failed"]:
+            print("  rerun the same command to resume unfinished runs")
+        print(f"  report: td3lab report {self.out}", flush=True)
+        return 1 if r["stopped"] or r["failed"] else 0
