@@ -146,7 +146,7 @@ def test_numpy_policy_is_the_actor_after_every_kind_of_write(tmp_path, preset, m
     other = make_agent(preset, mode, "seed=7")
     path = tmp_path / "policy.safetensors"
     save_policy(path, other, other.cfg, {})
-    agent.load_state_dict(ckpt.read_state(ckpt.read(path)), ("actor", "critics"))
+    agent.load_state_dict(ckpt.read_state(ckpt.read(path))["agent"], ("actor", "critics"))
     np.testing.assert_allclose(
         agent.policy(obs[0].numpy()), other.policy(obs[0].numpy()), rtol=0, atol=2e-6
     )

@@ -60,7 +60,7 @@ class TD3Agent:
         self.precision = fast.resolve_precision(cfg.precision, self.device)  # fp32 or bf16
         self._layers = policy_layers(self.actor)
         on_cpu = self.device.type == "cpu"
-        self._numpy_policy = fast.NumpyPolicy(self.actor) if on_cpu else None
+        self._numpy_policy = fast.NumpyPolicy(self._layers, cfg.network) if on_cpu else None
         self._compiled: fast.Compiled | None = None
         if cfg.compile:
             reason = fast.compiler_missing(self.device)

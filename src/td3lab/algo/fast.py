@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from td3lab.algo import td3
-from td3lab.algo.networks import Actor, policy_forward, policy_layers
+from td3lab.algo.networks import PolicyLayer, policy_forward
 from td3lab.config import NetworkConfig
 
 
@@ -86,18 +86,17 @@ class NumpyPolicy:
     acting is one observation at a time, where PyTorch's per-operator dispatch is most of
     the cost. The same forward as every other acting path (`networks.policy_forward`)."""
 
-    def __init__(self, actor: Actor) -> None:
-        if actor.net.weights[0].device.type != "cpu":
-            raise ValueError("NumpyPolicy needs an actor on the CPU")
+    def __init__(self, layers: list[PolicyLayer], spec: NetworkConfig) -> None:
+        """`layers`: `networks.policy_layers` of an actor on the CPU."""
         self.layers = [
             (
                 w.numpy(),
                 b.numpy(),
                 None if n is None else (*(t.numpy() for t in n[:4]), n[4]),
             )
-            for w, b, n in policy_layers(actor)
+            for w, b, n in layers
         ]
-        self.spec: NetworkConfig = actor.net.spec
+        self.spec = spec
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """μ(s) for one observation `[obs_dim]`, float32 `[act_dim]` in [-1, 1]."""

@@ -270,22 +270,16 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_export)
 
 
-def _policy_file(args: argparse.Namespace) -> Path:
-    from td3lab.train.policies import policy_file
-
-    return policy_file(args.run, args.checkpoint)
-
-
 def _eval(args: argparse.Namespace) -> int:
     import json
 
     from td3lab.train.envs import CLI_EVAL_STREAM, episode_seed, reward_threshold
     from td3lab.train.evaluation import evaluate, is_solved
-    from td3lab.train.policies import load_agent
+    from td3lab.train.policies import load_agent, policy_file
 
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
-    path = _policy_file(args)
+    path = policy_file(args.run, args.checkpoint)
     cfg, agent, _ = load_agent(path, env_id=args.env_id)
     seeds = [episode_seed(args.seed, CLI_EVAL_STREAM, i) for i in range(args.episodes)]
     result = evaluate(agent, cfg.env_id, seeds, cfg.gamma)
@@ -320,14 +314,14 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from td3lab.train.policies import load_agent
+    from td3lab.train.policies import load_agent, policy_file
     from td3lab.train.record import record_video
 
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; name a .mp4 or .gif file")
-    cfg, agent, _ = load_agent(_policy_file(args), env_id=args.env_id)
+    cfg, agent, _ = load_agent(policy_file(args.run, args.checkpoint), env_id=args.env_id)
     result = record_video(
         agent,
         cfg.env_id,
@@ -343,13 +337,13 @@ def _record(args: argparse.Namespace) -> int:
 
 def _export(args: argparse.Namespace) -> int:
     from td3lab.train.envs import make_env
-    from td3lab.train.policies import export_policy, load_agent
+    from td3lab.train.policies import export_policy, load_agent, policy_file
 
     if args.out.suffix != ".safetensors":
         raise UsageError("--out must end in .safetensors")
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; name a .safetensors file")
-    cfg, agent, _ = load_agent(_policy_file(args), env_id=args.env_id)
+    cfg, agent, _ = load_agent(policy_file(args.run, args.checkpoint), env_id=args.env_id)
     env = make_env(cfg.env_id)
     low, high = env.action_space.low.tolist(), env.action_space.high.tolist()
     out = export_policy(agent, cfg, low, high, args.out)

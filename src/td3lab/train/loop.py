@@ -555,9 +555,12 @@ class Trainer:
     # ---------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue as if never stopped, part by part."""
-        self.counters.csv_rows = {name: log.rows for name, log in self.logs.items()}
         return {
-            "loop": {**self.counters.state_dict(), "wall_time": self.wall_time()},
+            "loop": {
+                **self.counters.state_dict(),
+                "wall_time": self.wall_time(),
+                "csv_rows": {name: log.rows for name, log in self.logs.items()},
+            },
             "episode": self.episode.state_dict(),
             "agent": self.agent.state_dict(),
             "buffer": self.buffer.state_dict(),

@@ -24,11 +24,10 @@ POLICY_NETWORKS = ("actor", "critics")
 
 
 def save_policy(path: Path, agent: TD3Agent, cfg: Config, info: dict[str, Any]) -> None:
-    """The online actor and critics alone: what `eval` and `record` need."""
-    state = agent.state_dict()
-    ckpt.write_state(
-        path, ckpt.POLICY_FORMAT, cfg, {k: state[k] for k in POLICY_NETWORKS}, info=info
-    )
+    """The online actor and critics alone, where a checkpoint holds them (`agent/...`):
+    what `eval` and `record` need."""
+    networks = {k: dict(getattr(agent, k).state_dict()) for k in POLICY_NETWORKS}
+    ckpt.write_state(path, ckpt.POLICY_FORMAT, cfg, {"agent": networks}, info=info)
 
 
 def policy_file(run: Path, which: str) -> Path:
@@ -83,9 +82,7 @@ def load_agent(
     check_fits(cfg, obs_dim, act_dim, device, buffer=False)
     fast.prepare_process(device)
     agent = TD3Agent(cfg, obs_dim, act_dim, device)
-    state = ckpt.read_state(loaded)
-    if loaded.metadata.get("format") == ckpt.FORMAT:  # a checkpoint: its agent's networks
-        state = state.get("agent") if isinstance(state, dict) else None
+    state = ckpt.read_state(loaded).get("agent")  # a checkpoint's or a policy file's
     try:
         if not isinstance(state, dict):
             raise StateError("it holds no agent")
