@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import re
 import tomllib
@@ -383,6 +384,31 @@ def flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[prefix + k] = v
     return out
+
+
+# What may differ between the agents of one population (`algo.population`): the seed and
+# scalars that the batched update or each agent's own exploration reads per agent. `algo`
+# is a label. Everything else (shapes, schedules, devices) is the population's.
+PER_AGENT = (
+    "algo",
+    "seed",
+    "actor_lr",
+    "critic_lr",
+    "tau",
+    "gamma",
+    "exploration_noise",
+    "exploration_noise_final",
+    "noise_schedule",
+    "noise_decay_steps",
+    "target_policy_noise",
+    "target_noise_clip",
+)
+
+
+def population_key(values: dict[str, Any]) -> str:
+    """What configs must share to train as one population: all but `PER_AGENT`, as text."""
+    shared = {k: v for k, v in flatten(values).items() if k not in PER_AGENT}
+    return json.dumps(shared, sort_keys=True)
 
 
 def field_help(cls: type = Config, prefix: str = "") -> list[tuple[str, str, Any]]:

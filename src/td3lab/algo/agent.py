@@ -248,10 +248,12 @@ class UpdateStats:
 
     def __init__(self, device: torch.device) -> None:
         self.device = device
+        self.sums = torch.zeros(len(self.FIELDS), device=self.device, dtype=torch.float64)
         self.reset()
 
     def reset(self) -> None:
-        self.sums = torch.zeros(len(self.FIELDS), device=self.device, dtype=torch.float64)
+        # In place: in a population, `sums` is the agent's row of the population's sums.
+        self.sums.zero_()
         self.n_critic = 0
         self.n_actor = 0
 

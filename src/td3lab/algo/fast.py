@@ -116,6 +116,9 @@ class AdamState(NamedTuple):
     # This step's lr / (1 − β1^t) and √(1 − β2^t), computed before the step as a tensor, so
     # that the graph neither recompiles for a new t nor computes powers per element.
     corrections: torch.Tensor
+    # A population's learning rates, one tensor per parameter that broadcasts against it
+    # (each agent's lr on its own members); then corrections[0] is 1 / (1 − β1^t) alone.
+    lrs: list[torch.Tensor] | None = None
 
 
 def adam_state(optimizer: torch.optim.Adam) -> AdamState:
@@ -157,10 +160,14 @@ def adam_minimize(adam: AdamState) -> td3.Minimize:
         step_size, bias_correction2_sqrt = adam.corrections[0], adam.corrections[1]
         for s in adam.steps:
             s.add_(1)
-        for p, g, m, v in zip(adam.params, grads, adam.exp_avgs, adam.exp_avg_sqs, strict=True):
+        lrs = adam.lrs or [None] * len(adam.params)
+        for p, g, m, v, lr in zip(
+            adam.params, grads, adam.exp_avgs, adam.exp_avg_sqs, lrs, strict=True
+        ):
             m.lerp_(g, 1 - beta1)
             v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-            p.sub_(step_size * m / (v.sqrt() / bias_correction2_sqrt + adam.eps))
+            size = step_size if lr is None else lr * step_size
+            p.sub_(size * m / (v.sqrt() / bias_correction2_sqrt + adam.eps))
 
     def minimize(loss: torch.Tensor) -> None:
         step(torch.autograd.grad(loss, adam.params))
@@ -208,15 +215,20 @@ def full_stage(
 class Compiled:
     """The two stages as torch.compile graphs, one pair per agent (see `own_code`), each
     compiled on its first call. If compiling fails, `failed` says why and the caller runs
-    eagerly from then on."""
+    eagerly from then on. A population passes its own stages."""
 
-    def __init__(self, device: torch.device) -> None:
+    def __init__(
+        self,
+        device: torch.device,
+        critic: types.FunctionType = critic_stage,
+        full: types.FunctionType = full_stage,
+    ) -> None:
         # Trace torch.autograd.grad into the graph, so that each stage is one graph.
         if hasattr(torch._dynamo.config, "trace_autograd_ops"):
             torch._dynamo.config.trace_autograd_ops = True
         options = compile_options(device)
-        self.critic = self._first_call(own_code(critic_stage), options)
-        self.full = self._first_call(own_code(full_stage), options)
+        self.critic = self._first_call(own_code(critic), options)
+        self.full = self._first_call(own_code(full), options)
         self.seconds = 0.0  # wall time of the first calls, which compile
         self.failed: str | None = None
 

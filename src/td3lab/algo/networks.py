@@ -134,28 +134,45 @@ def _affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class Actor(nn.Module):
-    """Deterministic policy μ(s) in [-1, 1]^act_dim (the environment rescales)."""
+    """Deterministic policy μ(s) in [-1, 1]^act_dim (the environment rescales).
 
-    def __init__(self, obs_dim: int, act_dim: int, spec: NetworkConfig) -> None:
+    With `agents` K > 1, the actors of a population as one ensemble: observations
+    `[K, B, obs_dim]`, actions `[K, B, act_dim]`."""
+
+    def __init__(self, obs_dim: int, act_dim: int, spec: NetworkConfig, agents: int = 1) -> None:
         super().__init__()
-        self.net = EnsembleMLP(1, obs_dim, act_dim, spec)
+        self.agents = agents
+        self.net = EnsembleMLP(agents, obs_dim, act_dim, spec)
 
     def forward(self, obs: torch.Tensor, batch_stats: bool | None = None) -> torch.Tensor:
-        return torch.tanh(self.net(obs, batch_stats=batch_stats)[0])
+        out = torch.tanh(self.net(obs, batch_stats=batch_stats))
+        return out[0] if self.agents == 1 else out
 
 
 class Critics(nn.Module):
-    """N critics Q_i(s, a) held as one ensemble; returns `[N, B]`."""
+    """N critics Q_i(s, a) held as one ensemble; returns `[N, B]`.
 
-    def __init__(self, n: int, obs_dim: int, act_dim: int, spec: NetworkConfig) -> None:
+    With `agents` K > 1, the N critics of each of K agents: inputs `[K, B, ·]`, output
+    `[N, K, B]`. Member i*K + k is critic i of agent k, so that the first critics of all
+    agents (what their actors maximise) are the contiguous members [0, K)."""
+
+    def __init__(
+        self, n: int, obs_dim: int, act_dim: int, spec: NetworkConfig, agents: int = 1
+    ) -> None:
         super().__init__()
         self.n = n
-        self.net = EnsembleMLP(n, obs_dim + act_dim, 1, spec)
+        self.agents = agents
+        self.net = EnsembleMLP(n * agents, obs_dim + act_dim, 1, spec)
+
+    def _inputs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, act], dim=-1)
+        return x if self.agents == 1 else x.repeat(self.n, 1, 1)
 
     def forward(
         self, obs: torch.Tensor, act: torch.Tensor, batch_stats: bool | None = None
     ) -> torch.Tensor:
-        return self.net(torch.cat([obs, act], dim=-1), batch_stats=batch_stats).squeeze(-1)
+        out = self.net(self._inputs(obs, act), batch_stats=batch_stats).squeeze(-1)
+        return out if self.agents == 1 else out.view(self.n, self.agents, -1)
 
     def q1(
         self,
@@ -164,10 +181,11 @@ class Critics(nn.Module):
         detach_params: bool = False,
         batch_stats: bool | None = None,
     ) -> torch.Tensor:
-        """The first critic alone, `[B]`: what the actor maximises."""
+        """The first critic alone, `[B]` (`[K, B]` for K agents): what the actor maximises."""
         x = torch.cat([obs, act], dim=-1)
-        out = self.net(x, members=slice(0, 1), detach_params=detach_params, batch_stats=batch_stats)
-        return out[0, :, 0]
+        members = slice(0, self.agents)
+        out = self.net(x, members=members, detach_params=detach_params, batch_stats=batch_stats)
+        return out[0, :, 0] if self.agents == 1 else out[..., 0]
 
 
 class PolicyLayer(NamedTuple):
@@ -182,21 +200,23 @@ class PolicyLayer(NamedTuple):
 def policy_layers(actor: Actor) -> list[PolicyLayer]:
     """The actor's layers as views of its own tensors: what acting, the NumPy path and
     export read, and what loading an exported policy writes into. The views stay valid
-    because the update, the soft update and checkpoint loading all write in place."""
-    net = actor.net
+    because the update, the soft update and checkpoint loading all write in place.
+
+    For K agents the views keep the agent dimension (`[K, in, out]`, `[K, 1, out]`), so
+    that `policy_forward` acts for all K on observations `[K, E, obs_dim]`."""
+    net, k = actor.net, actor.agents
     layers = []
     for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
         norm = None
         if net.norms and i < len(net.norms):
             bn = net.norms[i]
-            norm = (
-                bn.running_mean,
-                bn.running_var,
-                bn.weight.detach(),
-                bn.bias.detach(),
-                bn.eps,
-            )
-        layers.append(PolicyLayer(w.detach()[0], b.detach()[0, 0], norm))
+            parts = (bn.running_mean, bn.running_var, bn.weight.detach(), bn.bias.detach())
+            if k > 1:
+                parts = tuple(t.view(k, 1, -1) for t in parts)
+            norm = (*parts, bn.eps)
+        if k == 1:
+            w, b = w[0], b[0, 0]
+        layers.append(PolicyLayer(w.detach(), b.detach(), norm))
     return layers
 
 

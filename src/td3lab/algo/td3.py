@@ -58,7 +58,7 @@ def critic_loss(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Σ_i mean_b (Q_i(s, a) − y)², and the critics' estimates `[N, B]`."""
     q = nets.critics(obs, actions, batch_stats=True)
-    return ((q - y) ** 2).mean(dim=1).sum(), q
+    return ((q - y) ** 2).mean(dim=-1).sum(), q
 
 
 def actor_loss(nets: Networks, obs: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from td3lab.algo.agent import TD3Agent
+from td3lab.algo.population import PopulationAgent
 from td3lab.train.envs import ActionScaler, episode_env
 
 
@@ -73,6 +74,61 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         np.array(qmins),
         np.array(discounted),
     )
+
+
+def evaluate_population(
+    pop: PopulationAgent, env_id: str, seeds: list[list[int]], gammas: list[float]
+) -> list[EvalResult]:
+    """`evaluate` for every agent of a population at once: the K × E episodes (E seeds
+    per agent, the seeds each agent's run would use alone) step together, so that each
+    step's actions are one batched forward of all K actors."""
+    k, e = len(seeds), len(seeds[0])
+    envs, first = [], []
+    for agent_seeds in seeds:
+        for seed in agent_seeds:
+            env, obs = episode_env(env_id, seed)
+            envs.append((env, ActionScaler(env.action_space)))
+            first.append(obs)
+    obs = np.stack(first).astype(np.float32).reshape(k, e, -1)
+    actions = pop.policy(obs)
+    # The critics' estimates at each episode's first state, before any step.
+    with torch.no_grad():
+        q = pop.q_values(
+            torch.as_tensor(obs, device=pop.device),
+            torch.as_tensor(actions, dtype=torch.float32, device=pop.device),
+        )  # [N, K, E]
+    q1s, qmins = q[0].cpu().numpy(), q.min(dim=0).values.cpu().numpy()
+    n = k * e
+    returns, discounted, weights = np.zeros(n), np.zeros(n), np.ones(n)
+    gamma = np.repeat(np.asarray(gammas, dtype=np.float64), e)
+    lengths = np.zeros(n, dtype=np.int64)
+    live = np.ones(n, dtype=bool)
+    flat_obs = obs.reshape(n, -1)
+    while live.any():
+        flat_actions = actions.reshape(n, -1)
+        for j in np.flatnonzero(live):
+            env, scale = envs[j]
+            o, reward, terminated, truncated, _ = env.step(scale(flat_actions[j]))
+            flat_obs[j] = o
+            returns[j] += float(reward)
+            discounted[j] += weights[j] * float(reward)
+            weights[j] *= gamma[j]
+            lengths[j] += 1
+            if terminated or truncated:
+                live[j] = False
+                env.close()
+        if live.any():
+            actions = pop.policy(flat_obs.reshape(k, e, -1))
+    return [
+        EvalResult(
+            returns[i * e : (i + 1) * e],
+            lengths[i * e : (i + 1) * e],
+            q1s[i].astype(np.float64),
+            qmins[i].astype(np.float64),
+            discounted[i * e : (i + 1) * e],
+        )
+        for i in range(k)
+    ]
 
 
 def is_solved(returns: np.ndarray, threshold: float | None, window: int = 100) -> bool | None:

@@ -13,6 +13,7 @@ import random
 import signal
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -42,7 +43,7 @@ from td3lab.train.envs import (
     episode_seed,
     make_env,
 )
-from td3lab.train.evaluation import evaluate
+from td3lab.train.evaluation import EvalResult, evaluate
 from td3lab.train.exploration import Exploration
 from td3lab.train.memory import check_fits
 from td3lab.train.policies import save_policy
@@ -278,6 +279,8 @@ class Trainer:
         self.tb: TensorBoard | None = None
         self.last_checkpoint: int | None = None  # step of the latest checkpoint on disk
         self.notes: list[str] = []  # one line each, for the user: what resume fell back from
+        # What resuming leaves to change in the folder: damaged and later checkpoints.
+        self._settle: tuple[list[tuple[Path, str]], list[Path]] = ([], [])
 
     @property
     def step(self) -> int:
@@ -364,11 +367,14 @@ class Trainer:
             self.write_status("failed", reason=message)
         return RunFailed(message)
 
-    def _collect(self) -> bool:
-        """One environment step, stored; the episode's row when it ends (then True)."""
+    def _collect(self, policy: Callable[[], np.ndarray] | None = None) -> bool:
+        """One environment step, stored; the episode's row when it ends (then True).
+        `policy` gives μ(s) where another computes it (a population, for all its agents)."""
         counters, episode = self.counters, self.episode
+        if policy is None:
+            policy = lambda: self.agent.policy(episode.obs)  # noqa: E731
         # Act: uniform random actions until learning starts, then μ(s) + Gaussian noise.
-        action = self.exploration.action(counters.step, lambda: self.agent.policy(episode.obs))
+        action = self.exploration.action(counters.step, policy)
         next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
         self.buffer.add(episode.obs, action, reward, next_obs, terminated)
         episode.obs = next_obs
@@ -394,8 +400,12 @@ class Trainer:
 
     def _learn(self, step: int, batch: Batch) -> None:
         """One update on `batch`, sampled at `step`; every `log_every` updates, a train row."""
+        self.agent.update(batch)
+        self._train_row(step)
+
+    def _train_row(self, step: int) -> None:
+        """The train row of the update just made at `step`, when one is due."""
         agent = self.agent
-        agent.update(batch)
         if agent.updates % self.cfg.log_every != 0:
             return
         now = time.perf_counter()
@@ -455,11 +465,18 @@ class Trainer:
             )
             episode.obs = checkpoint_obs
 
+    def eval_seeds(self) -> list[int]:
+        """The episode seeds of the next evaluation."""
+        cfg = self.cfg
+        first = self.counters.evaluations * cfg.eval_episodes
+        return [episode_seed(cfg.seed, EVAL_STREAM, first + j) for j in range(cfg.eval_episodes)]
+
     def _evaluate(self) -> None:
+        self._record_eval(evaluate(self.agent, self.cfg.env_id, self.eval_seeds(), self.cfg.gamma))
+
+    def _record_eval(self, result: EvalResult) -> None:
+        """The evaluation's row, the best policy when it is the best so far, run.json."""
         cfg, counters = self.cfg, self.counters
-        first = counters.evaluations * cfg.eval_episodes
-        seeds = [episode_seed(cfg.seed, EVAL_STREAM, first + j) for j in range(cfg.eval_episodes)]
-        result = evaluate(self.agent, cfg.env_id, seeds, cfg.gamma)
         counters.evaluations += 1
         row = {"step": counters.step, **result.row(), "wall_time": self.wall_time()}
         self.logs["evals"].write(row)
@@ -593,14 +610,16 @@ class Trainer:
         self.exploration.load_state_dict(state["exploration"], check=False)
         load_global_rng_state(state["rng"])
 
-    def save_checkpoint(self) -> Path:
-        """Everything needed to continue as if never stopped, in one atomic file."""
+    def save_checkpoint(self, prune: bool = True) -> Path:
+        """Everything needed to continue as if never stopped, in one atomic file. A
+        population prunes only once every member has written its own (`prune=False`)."""
         folder = layout.checkpoint_dir(self.out)
         folder.mkdir(exist_ok=True)
         path = folder / layout.checkpoint_name(self.counters.step)
         ckpt.write_state(path, ckpt.FORMAT, self.cfg, self.state_dict())
         self.last_checkpoint = self.counters.step
-        self._prune()
+        if prune:
+            self._prune()
         return path
 
     def _prune(self) -> None:
@@ -652,6 +671,22 @@ class Trainer:
         `NAME.damaged` and the one before it is used, with a line in `notes`; any other
         fault of a checkpoint or of the folder is refused before a file is changed.
         `env_id` is the id the user gave on the command line (see `env_id_from_file`)."""
+        trainer = cls.open_run(run, progress, env_id)
+        trainer.settle()
+        return trainer
+
+    @classmethod
+    def open_run(
+        cls,
+        run: Path,
+        progress: bool = True,
+        env_id: str | None = None,
+        until: int | None = None,
+    ) -> Trainer:
+        """`resume`'s checks and loading, with no file of the run changed yet: `settle`
+        makes the changes. `until`: resume from the latest checkpoint at or before this
+        step (a population's members resume at the step they all have); the later ones
+        are removed when it settles."""
         run = Path(run)
         if not run.exists():
             raise UsageError(f"{run} does not exist")
@@ -662,6 +697,8 @@ class Trainer:
         trainer = cls(cfg, run, progress=progress)
         trainer.lock = layout.lock_run(run)  # before touching any file of the run
         found = layout.list_checkpoints(run)
+        later = [p for p in found if until is not None and layout.checkpoint_step(p.name) > until]
+        found = [p for p in found if p not in later]
         damaged: list[tuple[Path, str]] = []
         for path in reversed(found):
             try:
@@ -681,15 +718,23 @@ class Trainer:
                     f"{layout.log_path(run, name)} has {on_disk} rows, its checkpoint saw "
                     f"{rows[name]}"
                 )
-        # Everything is checked: from here on the folder is changed.
+        trainer._settle = (damaged, later)
+        return trainer
+
+    def settle(self) -> None:
+        """The changes of the run folder that `open_run` checked and left to do."""
+        run, rows = self.out, self.counters.csv_rows
+        damaged, later = self._settle
         for path in layout.stale_temporaries(run):
             path.unlink(missing_ok=True)
         for path, why in damaged:
             name = layout.set_aside(path)
-            trainer.notes.append(f"{why}; set aside as {name}, resuming from step {trainer.step}")
+            self.notes.append(f"{why}; set aside as {name}, resuming from step {self.step}")
+        for path in later:  # the population recomputes them, exactly
+            path.unlink(missing_ok=True)
         for name, header in layout.LOGS.items():
             truncate_rows(layout.log_path(run, name), header, rows[name])
-        return trainer
+        self._settle = ([], [])
 
 
 def expected_counts(cfg: Config, step: int) -> dict[str, int]:

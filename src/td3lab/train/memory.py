@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -101,29 +102,70 @@ def _gib(n: int) -> str:
 
 
 def check_fits(
-    cfg: Config, obs_dim: int, act_dim: int, device: torch.device, buffer: bool = True
+    cfg: Config,
+    obs_dim: int,
+    act_dim: int,
+    device: torch.device,
+    buffer: bool = True,
+    agents: int = 1,
 ) -> None:
-    """One UsageError, saying how much is needed and how much there is, when the run
-    would not fit in this machine's memory."""
-    n = need(cfg, obs_dim, act_dim, buffer)
+    """One UsageError, saying how much is needed and how much there is, when the run (or
+    a population of `agents` such runs, each with its own buffer) would not fit in this
+    machine's memory."""
+    one = need(cfg, obs_dim, act_dim, buffer)
+    n = Need(one.buffer * agents, one.networks * agents, one.batch * agents)
     parts = []
     if buffer:
+        each = f"{agents} × {cfg.buffer_size:,}" if agents > 1 else f"{cfg.buffer_size:,}"
         parts.append(
-            f"replay buffer of {cfg.buffer_size:,} transitions {_gib(n.buffer)}, "
+            f"replay buffer of {each} transitions {_gib(n.buffer)}, "
             "twice while a checkpoint is written"
         )
     parts.append(f"networks and optimizer {_gib(n.networks)}")
     what = "; ".join(parts)
+    whole = f"a population of {agents} runs of this config" if agents > 1 else "this config"
+
+    def advice(room: int, used: Any) -> str:
+        if agents == 1:
+            return "lower buffer_size or the network sizes"
+        fits = fitting_agents(one, room, used)
+        if fits < 1:
+            return "not even one run fits: lower buffer_size or the network sizes"
+        return f"--max-population {fits} would fit"
+
     host = available_host()
     if host is not None and n.host(device) > host:
         raise UsageError(
-            f"this config needs about {_gib(n.host(device))} of memory ({what}); this "
-            f"machine has {_gib(host)} available (lower buffer_size or the network sizes)"
+            f"{whole} needs about {_gib(n.host(device))} of memory ({what}); this machine "
+            f"has {_gib(host)} available ({advice(host, lambda x: x.host(device))})"
         )
     if device.type == "cuda":
         free, _ = torch.cuda.mem_get_info(device)
         if n.device() > free:
             raise UsageError(
-                f"this config needs about {_gib(n.device())} of GPU memory ({what}); "
-                f"{device} has {_gib(free)} free"
+                f"{whole} needs about {_gib(n.device())} of GPU memory ({what}); "
+                f"{device} has {_gib(free)} free ({advice(free, lambda x: x.device())})"
             )
+
+
+def fitting_agents(one: Need, room: int, used: Any) -> int:
+    """The most agents of need `one` whose population fits in `room` bytes by `used`."""
+    k = 0
+    while used(Need(one.buffer * (k + 1), one.networks * (k + 1), one.batch * (k + 1))) <= room:
+        k += 1
+        if k >= 10_000:
+            break
+    return k
+
+
+def max_population(cfg: Config, obs_dim: int, act_dim: int, device: torch.device) -> int | None:
+    """How many runs of `cfg` fit in one population here (None: no limit is known)."""
+    one = need(cfg, obs_dim, act_dim)
+    fits = []
+    host = available_host()
+    if host is not None:
+        fits.append(fitting_agents(one, host, lambda x: x.host(device)))
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        fits.append(fitting_agents(one, free, lambda x: x.device()))
+    return min(fits) if fits else None

@@ -1,0 +1,389 @@
+"""A population: K agents whose configs differ only in their seeds and per-agent scalars
+(`config.PER_AGENT`), trained as one computation.
+
+Every weight, target, Adam moment and statistic of the K agents is one tensor with the
+agents stacked along its member dimension (`Actor` and `Critics` with `agents=K`), so one
+update is the same handful of batched matrix products as one agent's, K times larger. The
+update is `td3`'s, stage for stage, on `[K, B, ·]` batches: each agent's loss depends on
+its own weights only, so the gradient of their sum is every agent's own gradient, and
+Adam and the soft update are elementwise, with each agent's lr and τ on its members.
+
+The K `TD3Agent`s the population is built from stay the agents of their runs: their
+generators draw the smoothing noise, their counters and update statistics are kept
+current, and `write_member` copies an agent's slice of the stacked tensors into it
+whenever its run saves a file (checkpoint, policy), in exactly a single agent's format.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from td3lab.algo import fast, td3
+from td3lab.algo.agent import NETWORKS, TD3Agent
+from td3lab.algo.networks import Actor, Critics, policy_forward, policy_layers
+from td3lab.algo.td3 import Batch
+from td3lab.config import Config, population_key
+from td3lab.text import warn_once
+
+
+class Scalars(NamedTuple):
+    """The per-agent scalars `td3.td_target` reads, as tensors that broadcast over an
+    agent's `[K, B, ·]` rows."""
+
+    gamma: torch.Tensor  # [K, 1]
+    target_policy_noise: torch.Tensor  # [K, 1, 1]
+    target_noise_clip: torch.Tensor  # [K, 1, 1]
+
+
+def can_share(configs: Sequence[Config]) -> bool:
+    """Whether these configs may train as one population."""
+    return len({population_key(c.to_dict()) for c in configs}) == 1
+
+
+# ---------------------------------------------------------------- the update, batched
+def update_critics(
+    nets: td3.Networks,
+    scalars: Scalars,
+    batch: Batch,
+    noise: torch.Tensor | None,
+    minimize: td3.Minimize,
+) -> torch.Tensor:
+    """One critic step of every agent; returns `[K, 3]`: loss, mean Q, disagreement."""
+    # Target: smoothed target action, min over all target critics, no bootstrap past a terminal.
+    with torch.no_grad():
+        y = td3.td_target(nets, scalars, batch.rewards, batch.next_obs, batch.terminated, noise)
+
+    # Critics: each agent's sum over its critics of their mean squared errors to its y.
+    q = nets.critics(batch.obs, batch.actions, batch_stats=True)  # [N, K, B]
+    losses = ((q - y) ** 2).mean(dim=-1).sum(dim=0)
+    q = q.detach()
+    if q.shape[0] > 1:
+        disagreement = q.std(dim=0).mean(dim=-1)
+    else:
+        disagreement = torch.zeros_like(losses)
+    stats = torch.stack([losses.detach(), q.mean(dim=(0, 2)), disagreement], dim=1)
+    minimize(losses.sum())
+    return stats
+
+
+def update_actor_and_targets(
+    nets: td3.Networks,
+    taus: tuple[list[torch.Tensor], list[torch.Tensor]],
+    obs: torch.Tensor,
+    minimize: td3.Minimize,
+) -> torch.Tensor:
+    """One actor step of every agent, then the soft updates; returns the actor losses `[K]`."""
+    # Actor: maximise Q_1(s, μ(s)); the critic is only differentiated through, not trained.
+    action = nets.actor(obs, batch_stats=True)
+    losses = -nets.critics.q1(obs, action, detach_params=True, batch_stats=False).mean(dim=-1)
+    minimize(losses.sum())
+
+    # Targets: Polyak average of the weights with each agent's τ, copy of the statistics.
+    soft_update(nets.actor_target, nets.actor, taus[0])
+    soft_update(nets.critics_target, nets.critics, taus[1])
+    return losses.detach()
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, taus: list[torch.Tensor]) -> None:
+    """θ' ← τθ + (1 − τ)θ' with τ per member (`taus`: one tensor per parameter)."""
+    for t, s, tau in zip(target.parameters(), source.parameters(), taus, strict=True):
+        t.lerp_(s, tau)
+    for t, s in zip(target.buffers(), source.buffers(), strict=True):
+        t.copy_(s)
+
+
+def critic_stage(
+    nets: td3.Networks,
+    scalars: Scalars,
+    precision: str,
+    batch: Batch,
+    noise: torch.Tensor | None,
+    critic_adam: fast.AdamState,
+    sums: torch.Tensor,
+) -> None:
+    """A critic-only update of every agent, with the logged sums `[K, 4]`."""
+    minimize = fast.backward_in_forward_dtypes(fast.adam_minimize(critic_adam), precision)
+    with fast.autocast(precision, batch.obs.device):
+        stats = update_critics(nets, scalars, batch, noise, minimize)
+    with torch.no_grad():
+        sums[:, :3] += stats
+
+
+def full_stage(
+    nets: td3.Networks,
+    scalars: Scalars,
+    taus: tuple[list[torch.Tensor], list[torch.Tensor]],
+    precision: str,
+    batch: Batch,
+    noise: torch.Tensor | None,
+    critic_adam: fast.AdamState,
+    actor_adam: fast.AdamState,
+    sums: torch.Tensor,
+) -> None:
+    """A critic update of every agent, then the actor updates and the soft updates."""
+    critic_stage(nets, scalars, precision, batch, noise, critic_adam, sums)
+    minimize = fast.backward_in_forward_dtypes(fast.adam_minimize(actor_adam), precision)
+    with fast.autocast(precision, batch.obs.device):
+        losses = update_actor_and_targets(nets, taus, batch.obs, minimize)
+    with torch.no_grad():
+        sums[:, 3] += losses
+
+
+# ---------------------------------------------------------------- the population
+class Moments:
+    """Adam's state for one stacked network: both moments per parameter, one step count
+    (all agents step together) and each parameter's per-member learning rate."""
+
+    def __init__(
+        self, params: list[nn.Parameter], lrs: list[torch.Tensor], like: torch.optim.Adam
+    ) -> None:
+        """`like`: an agent's own optimizer, whose betas and eps every agent shares."""
+        group = like.param_groups[0]
+        self.params = params
+        self.exp_avgs = [torch.zeros_like(p) for p in params]
+        self.exp_avg_sqs = [torch.zeros_like(p) for p in params]
+        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in params]
+        self.lrs = lrs
+        self.betas = tuple(group["betas"])
+        self.eps = group["eps"]
+
+    def state(self) -> fast.AdamState:
+        beta1, beta2 = self.betas
+        t = float(self.steps[0]) + 1
+        corrections = torch.tensor(
+            [1 / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=self.params[0].device
+        )
+        return fast.AdamState(
+            self.params,
+            self.exp_avgs,
+            self.exp_avg_sqs,
+            self.steps,
+            self.betas,
+            self.eps,
+            corrections,
+            self.lrs,
+        )
+
+
+class PopulationAgent:
+    """K agents of one shape as one stacked computation (see the module's docstring)."""
+
+    def __init__(self, agents: Sequence[TD3Agent]) -> None:
+        if not agents:
+            raise ValueError("a population needs at least one agent")
+        configs = [a.cfg for a in agents]
+        if not can_share(configs):
+            raise ValueError("these agents' configs differ in more than per-agent scalars")
+        if len({a.updates for a in agents}) != 1:
+            raise ValueError("a population's agents must have made the same number of updates")
+        self.agents = list(agents)
+        first = self.agents[0]
+        self.cfg = cfg = first.cfg
+        self.k = k = len(agents)
+        self.device = first.device
+        self.precision = first.precision
+        self.act_dim = first.act_dim
+        obs_dim = first.actor.net.weights[0].shape[1]
+        spec = cfg.network
+        # The stacked weights are the agents' own (`read_member` below): their random
+        # initialisation must not move the process's generator, which checkpoints hold.
+        with torch.random.fork_rng(devices=[]):
+            self.actor = Actor(obs_dim, first.act_dim, spec, agents=k).to(self.device)
+            self.critics = Critics(cfg.n_critics, obs_dim, first.act_dim, spec, agents=k)
+            self.critics.to(self.device)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critics_target = copy.deepcopy(self.critics)
+        for net in (self.actor_target, self.critics_target):
+            net.requires_grad_(False)
+        for net in self.networks().values():
+            net.eval()  # as for one agent: the update asks for batch statistics explicitly
+        self.nets = td3.Networks(self.actor, self.critics, self.actor_target, self.critics_target)
+
+        def per_member(net: nn.Module, values: list[float]) -> list[torch.Tensor]:
+            v = torch.tensor(values, dtype=torch.float32, device=self.device)
+            return [v[_member_agents(net, p)] for p in net.parameters()]
+
+        self.actor_adam = Moments(
+            list(self.actor.parameters()),
+            per_member(self.actor, [c.actor_lr for c in configs]),
+            first.actor_optimizer,
+        )
+        self.critic_adam = Moments(
+            list(self.critics.parameters()),
+            per_member(self.critics, [c.critic_lr for c in configs]),
+            first.critic_optimizer,
+        )
+        taus = [c.tau for c in configs]
+        self.taus = (per_member(self.actor, taus), per_member(self.critics, taus))
+
+        def column(values: list[float], dims: int) -> torch.Tensor:
+            return torch.tensor(values, dtype=torch.float32, device=self.device).view(
+                k, *[1] * dims
+            )
+
+        self.scalars = Scalars(
+            column([c.gamma for c in configs], 1),
+            column([c.target_policy_noise for c in configs], 2),
+            column([c.target_noise_clip for c in configs], 2),
+        )
+        self.smoothing = any(c.target_policy_noise > 0 for c in configs)
+        self.updates = first.updates
+        self.sums = torch.zeros((k, 4), dtype=torch.float64, device=self.device)
+        for i, agent in enumerate(self.agents):
+            self.read_member(i)
+            self.sums[i] = agent.stats.sums
+            agent.stats.sums = self.sums[i]  # the agent's statistics are its row of these
+        self._layers = policy_layers(self.actor)
+        on_cpu = self.device.type == "cpu"
+        self._numpy_policy = fast.NumpyPolicy(self._layers, spec) if on_cpu else None
+        self._compiled: fast.Compiled | None = None
+        if cfg.compile and first.compiled:
+            self._compiled = fast.Compiled(self.device, critic_stage, full_stage)
+        self._share_engine()
+
+    def networks(self) -> dict[str, nn.Module]:
+        return {name: getattr(self, name) for name in NETWORKS}
+
+    @property
+    def compiled(self) -> bool:
+        return self._compiled is not None
+
+    def _share_engine(self) -> None:
+        # Each agent's run.json says how its updates ran: the population's way.
+        for agent in self.agents:
+            agent._compiled = self._compiled
+
+    # ---------------------------------------------------------------- acting
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """μ(s) of every agent: observations `[K, E, obs_dim]` (E per agent) to actions
+        `[K, E, act_dim]`, as NumPy arrays, with batch norm in eval mode."""
+        if self._numpy_policy is not None:
+            return self._numpy_policy(obs)
+        with torch.no_grad():
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            return policy_forward(self._layers, obs_t, self.cfg.network).cpu().numpy()
+
+    @torch.no_grad()
+    def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Every critic's estimate, `[N, K, E]`, with batch norm in eval mode."""
+        return self.critics(obs, act)
+
+    # ---------------------------------------------------------------- the update
+    def actor_update_due(self) -> bool:
+        return (self.updates + 1) % self.cfg.policy_delay == 0
+
+    def update(self, batch: Batch) -> None:
+        """One update of every agent on its own rows of `batch` (`[K, B, ·]`)."""
+        noise = self._smoothing_noise(batch.obs.shape[1])
+        full = self.actor_update_due()
+        args = (self.nets, self.scalars)
+        critic_adam = self.critic_adam.state()
+        actor_adam = self.actor_adam.state() if full else None
+        if self._compiled is not None:
+            try:
+                if full:
+                    self._compiled.full(
+                        *args, self.taus, self.precision, batch, noise, critic_adam,
+                        actor_adam, self.sums,
+                    )  # fmt: skip
+                else:
+                    self._compiled.critic(
+                        *args, self.precision, batch, noise, critic_adam, self.sums
+                    )
+            except fast.CompileFailed as e:
+                warn_once(f"{e}; the update runs eagerly")
+                self._compiled = None
+                self._share_engine()
+                critic_adam = self.critic_adam.state()
+        if self._compiled is None:
+            if full:
+                full_stage(
+                    *args, self.taus, self.precision, batch, noise, critic_adam, actor_adam,
+                    self.sums,
+                )  # fmt: skip
+            else:
+                critic_stage(*args, self.precision, batch, noise, critic_adam, self.sums)
+        self.updates += 1
+        for agent in self.agents:
+            agent.updates += 1
+            agent.stats.n_critic += 1
+            if full:
+                agent.actor_updates += 1
+                agent.stats.n_actor += 1
+
+    def _smoothing_noise(self, batch_size: int) -> torch.Tensor | None:
+        """Each agent's draws from its own generator, as it would draw them alone."""
+        if not self.smoothing:
+            return None
+        shape = (batch_size, self.act_dim)
+        draws = [
+            a.smoothing_noise(batch_size)
+            if a.cfg.target_policy_noise > 0
+            else torch.zeros(shape, device=self.device)
+            for a in self.agents
+        ]
+        return torch.stack(draws)
+
+    # ---------------------------------------------------------------- members
+    def write_member(self, i: int) -> None:
+        """Agent i's slice of every stacked tensor (networks and Adam moments) into agent i,
+        so that its state_dict is the population's state of it."""
+        self._copy(i, to_agent=True)
+
+    def read_member(self, i: int) -> None:
+        """Agent i's networks and Adam moments into its slice of the stacked tensors."""
+        self._copy(i, to_agent=False)
+
+    @torch.no_grad()
+    def _copy(self, i: int, to_agent: bool) -> None:
+        agent = self.agents[i]
+        for name, net in self.networks().items():
+            own = getattr(agent, name)
+            mine = net.state_dict(keep_vars=True)
+            for key, theirs in own.state_dict(keep_vars=True).items():
+                _move(_agent_slice(net, mine[key], i), theirs, to_agent)
+        for moments, net, optimizer, stepped in (
+            (self.actor_adam, self.actor, agent.actor_optimizer, agent.actor_updates > 0),
+            (self.critic_adam, self.critics, agent.critic_optimizer, agent.updates > 0),
+        ):
+            if not stepped:  # Adam has no moments before its first step
+                continue
+            state = fast.adam_state(optimizer)  # torch.optim.Adam's tensors, made if missing
+            for j in range(len(moments.params)):
+                _move(_agent_slice(net, moments.exp_avgs[j], i), state.exp_avgs[j], to_agent)
+                _move(_agent_slice(net, moments.exp_avg_sqs[j], i), state.exp_avg_sqs[j], to_agent)
+                _move(moments.steps[j], state.steps[j], to_agent)
+
+
+def _member_agents(net: nn.Module, p: torch.Tensor) -> torch.Tensor:
+    """For each element of `net`'s parameter `p`, the agent that owns it, shaped to
+    broadcast against `p` (member m of a K-agent ensemble belongs to agent m mod K)."""
+    members, k = net.net.members, net.agents
+    owner = torch.arange(members, device=p.device) % k
+    if p.dim() == 1:  # batch norm: member m owns features [m h, (m + 1) h)
+        return owner.repeat_interleave(p.shape[0] // members)
+    return owner.view(members, *[1] * (p.dim() - 1))
+
+
+def _agent_slice(net: nn.Module, t: torch.Tensor, i: int) -> torch.Tensor:
+    """The view of agent i's members of a stacked tensor of `net`: members i, i + K, ..."""
+    if t.dim() == 0:
+        return t
+    members, k = net.net.members, net.agents
+    if t.dim() == 1:
+        return t.view(members, -1)[i::k]
+    return t[i::k]
+
+
+def _move(stacked: torch.Tensor, own: torch.Tensor, to_agent: bool) -> None:
+    if to_agent:
+        own.copy_(stacked.reshape(own.shape))
+    else:
+        stacked.copy_(own.reshape(stacked.shape))

@@ -1,0 +1,241 @@
+"""Training a population: the runs of K configs that differ only in per-agent scalars, in
+lockstep, with one batched update for all K agents (`algo.population`).
+
+Each member is a `Trainer` of its own run folder, which does everything it does alone
+(its environment and episode seeds, buffer, exploration, CSVs, TensorBoard, best policy,
+checkpoints in the single-run format) except what the population does for all at once:
+acting (one batched forward of the K actors), the update, and evaluation (the K × E
+episodes stepped together). The loop below is `Trainer.run`'s, member by member.
+
+A population resumes exactly: every member checkpoints at the same steps, older
+checkpoints are pruned only once all have written theirs, and a population killed between
+two members' writes resumes every member from the last step all of them have.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from td3lab.algo.population import PopulationAgent, can_share
+from td3lab.algo.td3 import Batch
+from td3lab.config import Config, from_dict
+from td3lab.errors import RunFailed, UsageError
+from td3lab.runfolder import layout
+from td3lab.train.envs import make_env
+from td3lab.train.evaluation import evaluate_population
+from td3lab.train.loop import Interrupted, Trainer
+from td3lab.train.memory import check_fits
+
+
+class Population:
+    """K member Trainers in lockstep and the PopulationAgent that updates them."""
+
+    def __init__(self, members: list[Trainer], progress: bool = True) -> None:
+        steps = {m.step for m in members}
+        if len(steps) != 1:
+            raise ValueError(f"a population's members must be at one step, not {sorted(steps)}")
+        self.members = members
+        self.cfg = members[0].cfg
+        self.agent = PopulationAgent([m.agent for m in members])
+        self.progress = progress
+        self.stop_signal: int | None = None
+
+    @property
+    def step(self) -> int:
+        return self.members[0].step
+
+    @classmethod
+    def new(cls, configs: list[Config], outs: list[Path], progress: bool = True) -> Population:
+        """A population of new runs, one folder each."""
+        check_population_fits(configs)
+        members = [
+            Trainer(cfg, out, progress=False) for cfg, out in zip(configs, outs, strict=True)
+        ]
+        return cls(members, progress)
+
+    @classmethod
+    def resume(
+        cls, runs: list[Path], progress: bool = True, env_id: str | None = None
+    ) -> Population:
+        """The population of these run folders, each from the latest checkpoint that all of
+        them have (a kill between two members' checkpoints leaves one member ahead). Every
+        folder is checked before any is changed."""
+        configs = [from_dict(layout.read_config(Path(run))) for run in runs]
+        if not can_share(configs):
+            raise UsageError(
+                "these runs cannot train as one population: their configs differ in more "
+                "than the per-agent fields (seed, learning rates, tau, gamma, noise)"
+            )
+        check_population_fits(configs)
+        steps = [
+            {layout.checkpoint_step(p.name) for p in layout.list_checkpoints(run)} for run in runs
+        ]
+        common = set.intersection(*steps) if all(steps) else set()
+        until = max(common) if common else 0
+        while True:
+            members = [Trainer.open_run(run, False, env_id, until=until) for run in runs]
+            at = {m.step for m in members}
+            if len(at) == 1:
+                break
+            until = min(at)  # a damaged checkpoint sent one member further back
+        for m in members:
+            m.settle()
+        return cls(members, progress)
+
+    @property
+    def notes(self) -> list[str]:
+        return [f"{m.out}: {note}" for m in self.members for note in m.notes]
+
+    # ---------------------------------------------------------------- the loop
+    def run(self) -> None:
+        cfg, members = self.cfg, self.members
+        lead = members[0]  # every member has the same schedule: the lead's answers for all
+        started = time.perf_counter()
+        for m in members:
+            m.started = started
+        bar = tqdm(
+            total=cfg.total_steps * len(members),
+            initial=self.step * len(members),
+            unit="agent-step",
+            unit_scale=True,
+            desc=f"{len(members)} agents",
+            disable=not self.progress,
+            dynamic_ncols=True,
+            smoothing=0.05,
+        )
+
+        def collect() -> None:
+            self._collect()
+            bar.update(len(members))
+
+        handlers: dict[int, Any] = {}
+        try:
+            for m in members:
+                m._open_logs()
+                m.write_status("running")
+                m._begin_episode()
+                m.last_log = (time.perf_counter(), m.agent.updates)
+            handlers = self._catch_signals()
+            while self.step < cfg.total_steps:
+                if self.stop_signal is not None:
+                    self.save_checkpoints()
+                    for m in members:
+                        m.write_status("interrupted")
+                    raise Interrupted(self.stop_signal, self.step)
+                if lead._checkpoint_due(self.step):
+                    self.save_checkpoints()
+
+                collect()
+
+                # Learn: as one run does, with the K agents' batches stacked into one.
+                step = self.step
+                if step >= cfg.learning_starts and step % cfg.train_freq == 0:
+                    batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
+                    if lead._can_collect_ahead() and self.stop_signal is None:
+                        collect()
+                        batches.append((self.step, self._sample()))
+                    for at, batch in batches:
+                        self.agent.update(batch)
+                        for m in members:
+                            m._train_row(at)
+
+                if lead._eval_due(self.step):
+                    self._evaluate()
+            self.save_checkpoints()
+            for m in members:
+                m.tb.close()
+            for m in members:
+                m.write_status("finished")
+        except OSError as e:
+            raise self._failed(e) from None
+        finally:
+            for signum, handler in handlers.items():
+                signal.signal(signum, handler)
+            bar.close()
+            for m in members:
+                m._close_logs(quiet=True)
+
+    def _collect(self) -> None:
+        """One environment step of every member, μ(s) of all K computed at once if asked."""
+        members = self.members
+        actions: list[np.ndarray] = []
+
+        def mu(i: int) -> np.ndarray:
+            if not actions:
+                obs = np.stack([m.episode.obs for m in members])[:, None]
+                actions.append(self.agent.policy(obs)[:, 0])
+            return actions[0][i]
+
+        for i, m in enumerate(members):
+            m._collect(lambda i=i: mu(i))
+
+    def _sample(self) -> Batch:
+        """Each member's batch from its own buffer and generator, stacked `[K, B, ·]`."""
+        size = self.cfg.batch_size
+        batches = [m.buffer.sample(size) for m in self.members]
+        return Batch(*(torch.stack(field) for field in zip(*batches, strict=True)))
+
+    def _evaluate(self) -> None:
+        members = self.members
+        results = evaluate_population(
+            self.agent,
+            self.cfg.env_id,
+            [m.eval_seeds() for m in members],
+            [m.cfg.gamma for m in members],
+        )
+        for i, (m, result) in enumerate(zip(members, results, strict=True)):
+            self.agent.write_member(i)  # the best policy is saved from the member's agent
+            m._record_eval(result)
+
+    def save_checkpoints(self) -> None:
+        """Every member's checkpoint at this step; then, and only then, the pruning."""
+        for i, m in enumerate(self.members):
+            self.agent.write_member(i)
+            m.save_checkpoint(prune=False)
+        for m in self.members:
+            m._prune()
+
+    def _catch_signals(self) -> dict[int, Any]:
+        def stop(signum: int, frame: Any) -> None:
+            self.stop_signal = signum
+
+        old = {}
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[signum] = signal.signal(signum, stop)
+            except ValueError:  # not the main thread: signals stay with the caller
+                pass
+        return old
+
+    def _failed(self, error: OSError) -> RunFailed:
+        failures = [m._failed(error) for m in self.members]
+        return failures[0]
+
+    def complete(self) -> None:
+        for m in self.members:
+            m.complete()
+
+    def wall_time(self) -> float:
+        return max(m.wall_time() for m in self.members)
+
+
+def check_population_fits(configs: list[Config]) -> None:
+    """One UsageError before anything is allocated when K buffers would not fit."""
+    cfg = configs[0]
+    env = make_env(cfg.env_id)
+    try:
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    finally:
+        with contextlib.suppress(Exception):
+            env.close()
+    from td3lab.train.loop import resolve_device
+
+    check_fits(cfg, obs_dim, act_dim, resolve_device(cfg.device), agents=len(configs))
