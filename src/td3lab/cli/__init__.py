@@ -85,8 +85,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--resume",
         type=Path,
+        nargs="+",
         metavar="RUN",
-        help="carry on RUN from its latest checkpoint",
+        help="carry on RUN from its latest checkpoint; several RUNs whose configs differ "
+        "only in per-agent fields (seed, learning rates, tau, gamma, noise) carry on as one "
+        "population, trained as one batched computation (what td3lab compare starts)",
     )
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     p.add_argument("--threads", type=int, help="PyTorch intra-op threads")
@@ -115,17 +118,18 @@ def _train(args: argparse.Namespace) -> int:
             raise UsageError(
                 "--resume takes its config from the run folder; drop the other options"
             )
-        trainer = Trainer.resume(args.resume, progress=not args.no_progress, env_id=args.env_id)
+        runs = list(dict.fromkeys(args.resume))
+        if len(runs) > 1:
+            return _train_population(runs, args)
+        (run,) = runs
+        trainer = Trainer.resume(run, progress=not args.no_progress, env_id=args.env_id)
         for note in trainer.notes:
             print(f"td3lab: warning: {note}", file=sys.stderr)
         if trainer.step >= trainer.cfg.total_steps:
             trainer.complete()
-            print(
-                f"td3lab: {args.resume} already finished ({trainer.step} steps)",
-                file=sys.stderr,
-            )
+            print(f"td3lab: {run} already finished ({trainer.step} steps)", file=sys.stderr)
             return 0
-        print(f"td3lab: resuming {args.resume} at step {trainer.step}", file=sys.stderr)
+        print(f"td3lab: resuming {run} at step {trainer.step}", file=sys.stderr)
     else:
         cfg = resolve(
             algo=args.algo,
@@ -168,6 +172,42 @@ def _train(args: argparse.Namespace) -> int:
         )
         return 128 + e.signum
     _summary(trainer)
+    return 0
+
+
+def _train_population(runs: list[Path], args: argparse.Namespace) -> int:
+    from td3lab.train.loop import Interrupted
+    from td3lab.train.population import Population
+
+    for run in runs:
+        if not run.is_dir():
+            raise UsageError(f"{run} is not a run folder")
+    population = Population.resume(runs, progress=not args.no_progress, env_id=args.env_id)
+    for note in population.notes:
+        print(f"td3lab: warning: {note}", file=sys.stderr)
+    names = ", ".join(str(r) for r in runs)
+    if population.step >= population.cfg.total_steps:
+        population.complete()
+        print(f"td3lab: {names} already finished ({population.step} steps)", file=sys.stderr)
+        return 0
+    print(
+        f"td3lab: training {len(runs)} runs as one population from step {population.step}: {names}",
+        file=sys.stderr,
+    )
+    try:
+        population.run()
+    except RunFailed as e:
+        print(f"td3lab: error: {e}", file=sys.stderr)
+        return 1
+    except Interrupted as e:
+        print(
+            f"td3lab: stopped at step {e.step}; checkpoints saved, resume with "
+            f"td3lab train --resume {' '.join(str(r) for r in runs)}",
+            file=sys.stderr,
+        )
+        return 128 + e.signum
+    for member in population.members:
+        _summary(member)
     return 0
 
 

@@ -94,6 +94,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="local",
         help="local: a pool of processes on this machine (default); ray: one Ray task per run",
     )
+    p.add_argument(
+        "--population",
+        choices=("auto", "off"),
+        default="auto",
+        help="auto (default): runs whose configs differ only in per-agent fields (seed, "
+        "learning rates, tau, gamma, noise) train together as one batched computation, a "
+        "population, each in its own run folder; off: one training per run",
+    )
+    p.add_argument(
+        "--max-population",
+        type=int,
+        metavar="K",
+        help="at most K runs in one population (default: as many as fit in memory)",
+    )
     p.add_argument("--workers", type=int, help="local: trainings at once (default 1)")
     p.add_argument(
         "--threads",

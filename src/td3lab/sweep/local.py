@@ -1,5 +1,6 @@
-"""`td3lab compare --backend local`: the sweep's runs as `td3lab train` processes here,
-`--workers` at a time. Each limits its PyTorch threads so that workers × threads never
+"""`td3lab compare --backend local`: the sweep's jobs as `td3lab train` processes here,
+`--workers` at a time. A job is one run, or a population of runs trained as one
+computation (`plan.populations`). Each limits its PyTorch threads so that workers × threads never
 exceeds the cores: oversubscribed trainings slow each other down far more than they gain
 (docs/speed.md)."""
 
@@ -19,15 +20,18 @@ from td3lab.sweep.plan import (
     Planned,
     child_env,
     cpu_cores,
+    job_argv,
+    job_name,
     last_line,
     plan,
     plan_line,
+    population_line,
+    populations,
     print_plan,
     print_warnings,
     progress_every,
     raise_interrupt,
     threads_per_run,
-    train_argv,
 )
 from td3lab.sweep.progress import JobProgress, Tally
 from td3lab.text import duration
@@ -46,11 +50,14 @@ def run(args: argparse.Namespace) -> int:
     runs = plan(args)
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
-    workers = max(1, min(args.workers, len(todo)))
+    jobs = populations(todo, args)
+    workers = max(1, min(args.workers, len(jobs)))
     threads = threads_per_run(args, cores, workers)
     plan_text = f"{workers} worker(s) × {threads} thread(s) on {cores} core(s)"
     print(f"{plan_line(runs, out)}; {plan_text if todo else 'nothing to run'}", flush=True)
     print_warnings(runs)
+    if any(len(job) > 1 for job in jobs):
+        print(f"  {population_line(jobs)}", flush=True)
     if args.dry_run:
         print_plan(runs)
         return 0
@@ -68,15 +75,15 @@ def run(args: argparse.Namespace) -> int:
     tally.say = progress.say
     tally.skip_finished(runs)
 
-    pending = deque(todo)
-    running: dict[subprocess.Popen, tuple[Planned, float, Path]] = {}
+    pending = deque(jobs)
+    running: dict[subprocess.Popen, tuple[list[Planned], float, Path]] = {}
     previous = signal.signal(signal.SIGTERM, raise_interrupt)
     try:
         while pending or running:
             while pending and len(running) < workers:
-                p = pending.popleft()
-                log = layout.sweep_log(out, p.folder.name)
-                argv = train_argv(p, args, threads)
+                job = pending.popleft()
+                log = layout.sweep_log(out, job_name(job))
+                argv = job_argv(job, args, threads)
                 with open(log, "a", encoding="utf-8") as f:
                     f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
                     f.flush()
@@ -87,19 +94,20 @@ def run(args: argparse.Namespace) -> int:
                         stdin=subprocess.DEVNULL,
                         env=env,
                     )
-                running[proc] = (p, time.monotonic(), log)
+                running[proc] = (job, time.monotonic(), log)
             time.sleep(POLL_S)
-            progress.tick([p for p, _, _ in running.values()])
+            progress.tick([p for job, _, _ in running.values() for p in job])
             for proc in [q for q in running if q.poll() is not None]:
-                p, started, log = running.pop(proc)
+                job, started, log = running.pop(proc)
                 elapsed = duration(time.monotonic() - started)
-                tally.ended(
-                    p,
-                    proc.returncode == 0,
-                    elapsed,
-                    last_line(log),
-                    f"exit {proc.returncode}",
-                )
+                for p in job:
+                    tally.ended(
+                        p,
+                        proc.returncode == 0,
+                        elapsed,
+                        last_line(log),
+                        f"exit {proc.returncode}",
+                    )
     except KeyboardInterrupt:
         _stop(running)
         print(

@@ -241,6 +241,103 @@ def _folder_state(p: Planned) -> str:
     return "finished" if finished else "unfinished"
 
 
+def populations(todo: list[Planned], args: argparse.Namespace) -> list[list[Planned]]:
+    """The jobs of a sweep: its unfinished runs grouped into populations (one job each),
+    or each run alone with `--population off`.
+
+    Runs share a population when their configs differ only in `config.PER_AGENT` and
+    they are within one checkpoint of each other (a population killed between two
+    members' checkpoints); every other difference makes separate populations, never a
+    wrong one. A group larger than `--max-population`, or than fits in memory, is split
+    into populations of sizes as even as possible."""
+    from td3lab.config import from_dict, population_key
+
+    mode = getattr(args, "population", None) or "auto"
+    cap = getattr(args, "max_population", None)
+    if cap is not None and cap < 1:
+        raise UsageError("--max-population must be at least 1")
+    if mode == "off" or not todo:
+        return [[p] for p in todo]
+    groups: dict[str, list[Planned]] = {}
+    for p in todo:
+        groups.setdefault(population_key(p.config), []).append(p)
+    jobs = []
+    for group in groups.values():
+        cfg = from_dict(group[0].config)
+        for cluster in _by_step(group, cfg.checkpoint_every):
+            limit = _fits(cfg, len(cluster), cap)
+            n = math.ceil(len(cluster) / limit)
+            size, extra = divmod(len(cluster), n)
+            start = 0
+            for i in range(n):
+                end = start + size + (i < extra)
+                jobs.append(cluster[start:end])
+                start = end
+    return jobs
+
+
+def _by_step(group: list[Planned], every: int) -> list[list[Planned]]:
+    """The runs of a group in clusters whose latest checkpoints are at most one
+    checkpoint apart: those a population can resume together."""
+    steps = {p.folder: layout.resume_step(p.folder) for p in group}
+    clusters, left = [], list(group)
+    while left:
+        low = min(steps[p.folder] for p in left)
+        cluster = [p for p in left if steps[p.folder] <= low + max(every, 0)]
+        clusters.append(cluster)
+        left = [p for p in left if p not in cluster]
+    return clusters
+
+
+def _fits(cfg: Any, size: int, cap: int | None) -> int:
+    """The largest population of `cfg`'s runs to form: `cap`, refused with one line when
+    that many would not fit in memory; else as many as fit."""
+    from td3lab.train.envs import make_env
+    from td3lab.train.loop import resolve_device
+    from td3lab.train.memory import check_fits, max_population
+
+    env = make_env(cfg.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    device = resolve_device(cfg.device)
+    if cap is not None:
+        check_fits(cfg, obs_dim, act_dim, device, agents=min(cap, size))
+        return cap
+    fits = max_population(cfg, obs_dim, act_dim, device)
+    return max(1, fits) if fits is not None else size
+
+
+def population_line(jobs: list[list[Planned]]) -> str:
+    """`populations: 5 jobs (3, 3, 3, 3, 3 runs); each trains its runs as one computation`."""
+    sizes = ", ".join(str(len(job)) for job in jobs)
+    return (
+        f"populations: {len(jobs)} job(s) of {sizes} run(s); each trains its runs as one "
+        "batched computation (--population off: one training per run)"
+    )
+
+
+def job_name(job: list[Planned]) -> str:
+    """The log name of a job: its run's folder, or the first member's and how many more."""
+    first = job[0].folder.name
+    return first if len(job) == 1 else f"{first}+{len(job) - 1}"
+
+
+def job_argv(job: list[Planned], args: argparse.Namespace, threads: int) -> list[str]:
+    """The `td3lab train` command of a job. A population resumes all its members' folders
+    (`train --resume RUN RUN ...`), so a new member's config.json is written first: this
+    function writes it."""
+    if len(job) == 1:
+        return train_argv(job[0], args, threads)
+    for p in job:
+        if p.state == "new":
+            p.folder.mkdir(parents=True, exist_ok=True)
+            layout.write_config(p.folder, p.config)
+            p.state = "unfinished"
+    env = ["--env", args.env_id] if args.env_id is not None else []
+    folders = [str(p.folder) for p in job]
+    return [*TRAIN_COMMAND, "--resume", *folders, *env, "--threads", str(threads), "--no-progress"]
+
+
 def train_args(
     p: Planned,
     args: argparse.Namespace,
