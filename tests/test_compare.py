@@ -28,8 +28,9 @@ FAKE_TRAIN = textwrap.dedent(
     from td3lab.config import resolve
 
     p = argparse.ArgumentParser()
-    for name in ("--algo", "--out", "--env", "--config", "--resume", "--threads"):
+    for name in ("--algo", "--out", "--env", "--config", "--threads"):
         p.add_argument(name)
+    p.add_argument("--resume", nargs="+")
     p.add_argument("--seed", type=int)
     p.add_argument("--total-steps", type=int)
     p.add_argument("--set", action="append", default=[])
@@ -39,9 +40,11 @@ FAKE_TRAIN = textwrap.dedent(
     with open(os.environ["FAKE_LOG"], "a") as f:
         call = {"argv": sys.argv[1:], "omp": os.environ.get("OMP_NUM_THREADS")}
         f.write(json.dumps(call) + "\\n")
+    runs = []
     if a.resume:
-        out = Path(a.resume)
-        cfg = json.loads((out / "config.json").read_text())
+        for folder in a.resume:
+            out = Path(folder)
+            runs.append((out, json.loads((out / "config.json").read_text())))
     else:
         out = Path(a.out)
         if out.is_dir() and any(out.iterdir()):
@@ -52,17 +55,18 @@ FAKE_TRAIN = textwrap.dedent(
                       total_steps=a.total_steps).to_dict()
         out.mkdir(parents=True)
         (out / "config.json").write_text(json.dumps(cfg))
-    failed = os.environ.get("FAKE_FAIL") == cfg["algo"]
-    stopped = os.environ.get("FAKE_STOP") == cfg["algo"]
-    state = "running" if failed else "interrupted" if stopped else "finished"
-    status = {"status": state, "algo": cfg["algo"], "seed": cfg["seed"],
-              "total_steps": cfg["total_steps"],
-              "steps_done": 0 if failed or stopped else cfg["total_steps"]}
-    (out / "run.json").write_text(json.dumps(status))
-    if failed:
-        sys.exit("boom: fake failure")
-    if stopped:
-        sys.exit(130)
+        runs.append((out, cfg))
+    code = 0
+    for out, cfg in runs:
+        failed = os.environ.get("FAKE_FAIL") == cfg["algo"]
+        stopped = os.environ.get("FAKE_STOP") == cfg["algo"]
+        state = "running" if failed else "interrupted" if stopped else "finished"
+        status = {"status": state, "algo": cfg["algo"], "seed": cfg["seed"],
+                  "total_steps": cfg["total_steps"],
+                  "steps_done": 0 if failed or stopped else cfg["total_steps"]}
+        (out / "run.json").write_text(json.dumps(status))
+        code = "boom: fake failure" if failed else 130 if stopped else code
+    sys.exit(code)
     """
 )
 
@@ -85,10 +89,12 @@ def calls(log: Path) -> list[dict]:
     return [json.loads(line) for line in log.read_text().splitlines()]
 
 
-def run_compare(out: Path, *extra: str) -> int:
+def run_compare(out: Path, *extra: str, population: str = "off") -> int:
+    """The scheduling tests schedule runs one by one (`--population off`); the population
+    tests below ask for populations."""
     return main(
         ["compare", "--algos", "ddpg,td3", "--seeds", "0,1", "--env", "Pendulum-v1",
-         "--total-steps", "3000", "--out", str(out), *extra]
+         "--total-steps", "3000", "--out", str(out), "--population", population, *extra]
     )  # fmt: skip
 
 
@@ -277,3 +283,91 @@ def test_real_comparison_then_report(tmp_path: Path) -> None:
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "0 trained, 4 skipped" in r.stdout
     assert time.monotonic() - started < 30
+
+
+# ---------------------------------------------------------------- populations
+def test_populations_group_the_runs_that_share_a_shape(fake: Path, tmp_path: Path, capsys) -> None:
+    """By default ddpg's seeds form one population and td3's another: one `train --resume`
+    of all a population's folders each, every new folder holding its own config first."""
+    out = tmp_path / "cmp"
+    assert run_compare(out, population="auto") == 0
+    printed = capsys.readouterr().out
+    assert "populations: 2 job(s) of 2, 2 run(s)" in printed
+    jobs = [c["argv"] for c in calls(fake)]
+    assert len(jobs) == 2
+    for algo, argv in zip(("ddpg", "td3"), jobs, strict=True):
+        folders = [str(out / f"{algo}__seed{s}") for s in (0, 1)]
+        assert argv[: 1 + len(folders)] == ["--resume", *folders]
+        for seed, folder in enumerate(folders):
+            assert json.loads((Path(folder) / "config.json").read_text())["seed"] == seed
+    assert "4 trained, 0 skipped" in printed
+    assert (out / "logs" / "ddpg__seed0+1.log").exists()
+    assert run_compare(out, population="auto") == 0
+    assert len(calls(fake)) == 2  # finished: nothing starts again
+
+
+def test_only_per_agent_fields_may_differ_within_a_population(fake: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    code = main(
+        ["compare", "--algos", "td3", "--seeds", "0,1", "--env", "Pendulum-v1",
+         "--total-steps", "3000", "--out", str(out), "--grid", "actor_lr=0.001,0.0003",
+         "--grid", "batch_size=64,128"]
+    )  # fmt: skip
+    assert code == 0
+    jobs = sorted(
+        sorted(Path(f).name for f in c["argv"][1 : c["argv"].index("--env")])
+        for c in calls(fake)
+    )
+    # actor_lr is per agent, batch_size is not: one population per batch size
+    assert jobs == [
+        [f"td3__actor_lr=0.0003__batch_size={b}__seed{s}" for s in (0, 1)]
+        + [f"td3__actor_lr=0.001__batch_size={b}__seed{s}" for s in (0, 1)]
+        for b in (128, 64)
+    ]
+
+
+def test_max_population_splits_evenly_and_off_trains_each_run_alone(
+    fake: Path, tmp_path: Path
+) -> None:
+    def sizes(out: Path, *extra: str) -> list[int]:
+        before = len(calls(fake))
+        code = main(
+            ["compare", "--algos", "td3", "--seeds", "0-4", "--env", "Pendulum-v1",
+             "--total-steps", "3000", "--out", str(out), *extra]
+        )  # fmt: skip
+        assert code == 0
+        argvs = [c["argv"] for c in calls(fake)[before:]]
+        return [a.index("--env") - 1 if a[0] == "--resume" else 1 for a in argvs]
+
+    assert sizes(tmp_path / "a", "--max-population", "2") == [2, 2, 1]
+    assert sizes(tmp_path / "b") == [5]
+    assert sizes(tmp_path / "c", "--population", "off") == [1] * 5
+
+
+def test_a_population_that_does_not_fit_is_refused_before_anything_starts(
+    fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    import torch
+
+    from td3lab.config import resolve
+    from td3lab.errors import UsageError
+    from td3lab.train import memory
+
+    monkeypatch.setattr(memory, "available_host", lambda: 2 * 2**30)  # 2 GiB
+    out = tmp_path / "cmp"
+    argv = ["compare", "--algos", "td3", "--seeds", "0-9", "--env", "BipedalWalker-v3",
+            "--total-steps", "3000", "--out", str(out)]  # fmt: skip
+    assert main([*argv, "--max-population", "10"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("td3lab: error: a population of 10 runs of this config needs about")
+    fits = int(re.search(r"--max-population (\d+) would fit", line).group(1))
+    assert not out.exists() and not calls(fake)
+    cfg = resolve(algo="td3")
+    memory.check_fits(cfg, 24, 4, torch.device("cpu"), agents=fits)
+    with pytest.raises(UsageError):
+        memory.check_fits(cfg, 24, 4, torch.device("cpu"), agents=fits + 1)
+    # Without --max-population, the runs are split into even populations that fit.
+    assert 1 < fits < 10
+    assert main(argv) == 0
+    sizes = [c["argv"].index("--env") - 1 for c in calls(fake)]
+    assert sum(sizes) == 10 and max(sizes) <= fits and max(sizes) - min(sizes) <= 1

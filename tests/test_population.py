@@ -118,3 +118,191 @@ def test_population_acts_as_each_agent():
     for i, agent in enumerate(agents):
         for e in range(5):
             np.testing.assert_allclose(actions[i, e], agent.policy(obs[i, e]), atol=1e-6)
+
+
+def test_compiled_population_update_equals_eager():
+    """fp32+compile computes the population update of fp32 eager (critic and full stage)."""
+    pytest.importorskip("torch._inductor")
+    from td3lab.algo.fast import compiler_missing
+
+    if compiler_missing(torch.device("cpu")) is not None:
+        pytest.skip("no C++ compiler")
+    eager = PopulationAgent(make_agents("td3", MEMBERS))
+    compiled = PopulationAgent(make_agents("td3", MEMBERS, mode=("fp32", True)))
+    assert compiled.compiled
+    for u in range(2):
+        b = stack(batches(len(MEMBERS), seed=u))
+        eager.update(b)
+        compiled.update(b)
+    for name, net in eager.networks().items():
+        other = compiled.networks()[name]
+        for (key, t), u in zip(net.state_dict().items(), other.state_dict().values(), strict=True):
+            assert torch.allclose(t.float(), u.float(), atol=1e-5), (name, key)
+    assert torch.allclose(eager.sums, compiled.sums, rtol=1e-5)
+
+
+def test_population_evaluation_is_each_agents_evaluation():
+    from td3lab.train.evaluation import evaluate, evaluate_population
+
+    agents = []
+    for seed in (0, 1, 2):
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, sets=["network.hidden=[16,16]"])
+        torch.manual_seed(seed)
+        agents.append(TD3Agent(cfg, 3, 1, torch.device("cpu")))
+    pop = PopulationAgent(agents)
+    seeds = [[10 * i, 10 * i + 1] for i in range(3)]
+    together = evaluate_population(pop, "Pendulum-v1", seeds, [0.99, 0.9, 0.99])
+    for i, agent in enumerate(agents):
+        alone = evaluate(agent, "Pendulum-v1", seeds[i], [0.99, 0.9, 0.99][i])
+        for field in ("returns", "lengths", "q_estimates", "q_min_estimates", "discounted_returns"):
+            np.testing.assert_allclose(
+                getattr(together[i], field), getattr(alone, field), rtol=1e-4, err_msg=field
+            )
+
+
+# ---------------------------------------------------------------- population runs
+TINY = ["network.hidden=[32,32]", "learning_starts=300", "buffer_size=5000", "batch_size=32",
+        "log_every=100", "eval_every=500", "eval_episodes=2", "checkpoint_every=500",
+        "compile=false"]  # fmt: skip
+WALL = {"wall_time", "updates_per_s"}
+
+
+def compare_argv(out, algos="td3"):
+    argv = ["compare", "--algos", algos, "--seeds", "0-2", "--env", "Pendulum-v1",
+            "--total-steps", "1500", "--out", str(out), "--progress-every", "0"]  # fmt: skip
+    for item in TINY:
+        argv += ["--set", item]
+    return argv
+
+
+def rows(run, name):
+    import csv
+
+    with open(run / f"{name}.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k not in WALL} for r in csv.DictReader(f)]
+
+
+def final_tensors(run):
+    from safetensors.torch import load_file
+
+    from td3lab.runfolder import layout
+
+    return load_file(layout.list_checkpoints(run)[-1])
+
+
+def assert_same_runs(a, b, names):
+    for name in names:
+        for log in ("episodes", "evals", "train"):
+            assert rows(a / name, log) == rows(b / name, log), (name, log)
+        ta, tb = final_tensors(a / name), final_tensors(b / name)
+        assert ta.keys() == tb.keys()
+        for key in ta:
+            assert torch.equal(ta[key], tb[key]), (name, key)
+
+
+MEMBER_NAMES = [f"td3__seed{s}" for s in range(3)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """One uninterrupted population of three td3 seeds on Pendulum-v1."""
+    from td3lab.cli import main
+
+    out = tmp_path_factory.mktemp("reference")
+    assert main(compare_argv(out)) == 0
+    return out
+
+
+def test_the_same_population_twice_gives_identical_runs(reference, tmp_path):
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    assert main(compare_argv(tmp_path)) == 0
+    assert_same_runs(reference, tmp_path, MEMBER_NAMES)
+    for name in MEMBER_NAMES:
+        status = layout.read_status(reference / name)
+        assert status.finished(1500) and status.get("seed") == int(name[-1])
+        assert len(rows(reference / name, "evals")) == 3
+
+
+def test_a_killed_population_resumes_exactly(reference, tmp_path):
+    """SIGKILL at a random moment after the members' checkpoints at step 1000, with the
+    later members' checkpoints removed (as if the kill came between two members' writes):
+    the same compare command gives the rows and final weights of a run never stopped."""
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+    from td3lab.sweep.plan import child_env
+
+    assert main([*compare_argv(tmp_path), "--dry-run"]) == 0
+    folders = [tmp_path / n for n in MEMBER_NAMES]
+    for folder, seed in zip(folders, range(3), strict=True):
+        folder.mkdir()
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, total_steps=1500, sets=TINY)
+        layout.write_config(folder, cfg.to_dict())
+    child = subprocess.Popen(
+        [sys.executable, "-m", "td3lab", "train", "--resume", *map(str, folders),
+         "--no-progress", "--threads", "1"],
+        env=child_env(1), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.monotonic() + 300
+    wanted = layout.checkpoint_name(1000)
+    while not all((layout.checkpoint_dir(f) / wanted).exists() for f in folders):
+        assert child.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    time.sleep(random.uniform(0, 0.3))
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    if not layout.read_status(folders[0]).finished(1500):
+        for f in folders[1:]:
+            (layout.checkpoint_dir(f) / wanted).unlink()
+    assert main(compare_argv(tmp_path)) == 0
+    assert_same_runs(reference, tmp_path, MEMBER_NAMES)
+    for f in folders:  # nothing left beside the kept checkpoints
+        assert sorted(p.name for p in layout.checkpoint_dir(f).iterdir()) == [
+            layout.checkpoint_name(1000),
+            layout.checkpoint_name(1500),
+        ]
+
+
+def test_a_member_continues_alone(reference, tmp_path):
+    """A member's folder holds all it needs: `train --resume MEMBER` carries it on alone
+    (not bit-identical to the population's continuation, but the same schedule)."""
+    import shutil
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    member = tmp_path / "member"
+    shutil.copytree(reference / MEMBER_NAMES[1], member)
+    for path in layout.list_checkpoints(member)[1:]:
+        path.unlink()  # back to the checkpoint at step 1000
+    assert layout.resume_step(member) == 1000
+    assert main(["train", "--resume", str(member), "--no-progress"]) == 0
+    for log in ("episodes", "evals", "train"):
+        mine, theirs = rows(member, log), rows(reference / MEMBER_NAMES[1], log)
+        assert [r["step"] for r in mine] == [r["step"] for r in theirs]
+        assert mine[: len(mine) // 2] == theirs[: len(theirs) // 2]  # before step 1000
+    assert layout.read_status(member).finished(1500)
+    assert main(["eval", str(member), "--episodes", "1"]) == 0
+
+
+def test_runs_that_cannot_share_a_population_are_refused_in_one_line(reference, capsys):
+    from td3lab.cli import main
+
+    other = resolve(algo="ddpg", env_id="Pendulum-v1", total_steps=1500, sets=TINY)
+    from td3lab.runfolder import layout
+
+    folder = reference.parent / "ddpg-alone"
+    folder.mkdir(exist_ok=True)
+    layout.write_config(folder, other.to_dict())
+    code = main(["train", "--resume", str(reference / MEMBER_NAMES[0]), str(folder)])
+    assert code == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "cannot train as one population" in line
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json"]  # nothing written

@@ -36,14 +36,21 @@ def mlp_parameters(inputs: int, hidden: list[int], outputs: int, batch_norm: boo
 class Need:
     """Bytes a run needs, by part."""
 
-    buffer: int  # the replay buffer, once
+    buffer: int  # the replay buffer, once (a population's: all of them)
     networks: int  # actor, critics, targets, gradients and Adam state
     batch: int  # one update's activations
+    copy: int = -1  # one run's buffer, serialised for its checkpoint (-1: all of `buffer`)
 
     def host(self, device: torch.device) -> int:
-        """Bytes of main memory: the buffer twice (it is serialised for a checkpoint)."""
+        """Bytes of main memory: the buffer, and a second copy of one run's buffer while
+        its checkpoint is written (a population's members write theirs one at a time)."""
         on_host = device.type == "cpu"
-        return 2 * self.buffer + (self.networks + self.batch if on_host else 0) + MARGIN
+        copy = self.buffer if self.copy < 0 else self.copy
+        return self.buffer + copy + (self.networks + self.batch if on_host else 0) + MARGIN
+
+    def times(self, agents: int) -> Need:
+        """What a population of `agents` such runs needs."""
+        return Need(self.buffer * agents, self.networks * agents, self.batch * agents, self.buffer)
 
     def device(self) -> int:
         """Bytes on an accelerator, when the run trains on one."""
@@ -113,13 +120,13 @@ def check_fits(
     a population of `agents` such runs, each with its own buffer) would not fit in this
     machine's memory."""
     one = need(cfg, obs_dim, act_dim, buffer)
-    n = Need(one.buffer * agents, one.networks * agents, one.batch * agents)
+    n = one.times(agents)
     parts = []
     if buffer:
         each = f"{agents} × {cfg.buffer_size:,}" if agents > 1 else f"{cfg.buffer_size:,}"
         parts.append(
             f"replay buffer of {each} transitions {_gib(n.buffer)}, "
-            "twice while a checkpoint is written"
+            "and one more while a checkpoint is written"
         )
     parts.append(f"networks and optimizer {_gib(n.networks)}")
     what = "; ".join(parts)
@@ -151,7 +158,7 @@ def check_fits(
 def fitting_agents(one: Need, room: int, used: Any) -> int:
     """The most agents of need `one` whose population fits in `room` bytes by `used`."""
     k = 0
-    while used(Need(one.buffer * (k + 1), one.networks * (k + 1), one.batch * (k + 1))) <= room:
+    while used(one.times(k + 1)) <= room:
         k += 1
         if k >= 10_000:
             break
