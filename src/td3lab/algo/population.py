@@ -176,8 +176,8 @@ class PopulationAgent:
     """K agents of one shape as one stacked computation (see the module's docstring)."""
 
     def __init__(self, agents: Sequence[TD3Agent]) -> None:
-        if not agents:
-            raise ValueError("a population needs at least one agent")
+        if len(agents) < 2:
+            raise ValueError("a population has two agents or more (one trains as a TD3Agent)")
         configs = [a.cfg for a in agents]
         if not can_share(configs):
             raise ValueError("these agents' configs differ in more than per-agent scalars")
