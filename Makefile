@@ -15,6 +15,9 @@ STEPS ?= 1000000
 OUT ?= runs/paper
 # One training at a time uses both cores best (two at once ran ~10x slower each here).
 WORKERS ?= 1
+# auto: a preset's seeds train as one population where that is faster (a GPU, AMX);
+# on: always; off: one training per run (README, "Populations").
+POPULATION ?= auto
 
 .PHONY: install train test lint bench clean
 
@@ -28,7 +31,7 @@ $(STAMP): pyproject.toml constraints.txt
 # Rerunning skips finished runs and resumes unfinished ones from their checkpoints.
 train: $(STAMP)
 	$(BIN)/td3lab compare --algos $(ALGOS) --seeds $(SEEDS) --env $(ENV) \
-		--total-steps $(STEPS) --out $(OUT) --workers $(WORKERS)
+		--total-steps $(STEPS) --out $(OUT) --workers $(WORKERS) --population $(POPULATION)
 	$(BIN)/td3lab report $(OUT)
 
 test: $(STAMP)

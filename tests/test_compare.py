@@ -290,7 +290,7 @@ def test_populations_group_the_runs_that_share_a_shape(fake: Path, tmp_path: Pat
     """By default ddpg's seeds form one population and td3's another: one `train --resume`
     of all a population's folders each, every new folder holding its own config first."""
     out = tmp_path / "cmp"
-    assert run_compare(out, population="auto") == 0
+    assert run_compare(out, population="on") == 0
     printed = capsys.readouterr().out
     assert "populations: 2 job(s) of 2, 2 run(s)" in printed
     jobs = [c["argv"] for c in calls(fake)]
@@ -302,7 +302,7 @@ def test_populations_group_the_runs_that_share_a_shape(fake: Path, tmp_path: Pat
             assert json.loads((Path(folder) / "config.json").read_text())["seed"] == seed
     assert "4 trained, 0 skipped" in printed
     assert (out / "logs" / "ddpg__seed0+1.log").exists()
-    assert run_compare(out, population="auto") == 0
+    assert run_compare(out, population="on") == 0
     assert len(calls(fake)) == 2  # finished: nothing starts again
 
 
@@ -310,13 +310,13 @@ def test_only_per_agent_fields_may_differ_within_a_population(fake: Path, tmp_pa
     out = tmp_path / "cmp"
     code = main(
         ["compare", "--algos", "td3", "--seeds", "0,1", "--env", "Pendulum-v1",
-         "--total-steps", "3000", "--out", str(out), "--grid", "actor_lr=0.001,0.0003",
+         "--total-steps", "3000", "--out", str(out), "--population", "on",
+         "--grid", "actor_lr=0.001,0.0003",
          "--grid", "batch_size=64,128"]
     )  # fmt: skip
     assert code == 0
     jobs = sorted(
-        sorted(Path(f).name for f in c["argv"][1 : c["argv"].index("--env")])
-        for c in calls(fake)
+        sorted(Path(f).name for f in c["argv"][1 : c["argv"].index("--env")]) for c in calls(fake)
     )
     # actor_lr is per agent, batch_size is not: one population per batch size
     assert jobs == [
@@ -329,6 +329,8 @@ def test_only_per_agent_fields_may_differ_within_a_population(fake: Path, tmp_pa
 def test_max_population_splits_evenly_and_off_trains_each_run_alone(
     fake: Path, tmp_path: Path
 ) -> None:
+    from td3lab.config import resolve
+
     def sizes(out: Path, *extra: str) -> list[int]:
         before = len(calls(fake))
         code = main(
@@ -339,9 +341,12 @@ def test_max_population_splits_evenly_and_off_trains_each_run_alone(
         argvs = [c["argv"] for c in calls(fake)[before:]]
         return [a.index("--env") - 1 if a[0] == "--resume" else 1 for a in argvs]
 
-    assert sizes(tmp_path / "a", "--max-population", "2") == [2, 2, 1]
-    assert sizes(tmp_path / "b") == [5]
+    assert sizes(tmp_path / "a", "--population", "on", "--max-population", "2") == [2, 2, 1]
+    assert sizes(tmp_path / "b", "--population", "on") == [5]
     assert sizes(tmp_path / "c", "--population", "off") == [1] * 5
+    # auto: where populations are faster (docs/speed.md), and not elsewhere
+    pays = compare.population_pays(resolve(algo="td3", env_id="Pendulum-v1"))
+    assert sizes(tmp_path / "d") == ([5] if pays else [1] * 5)
 
 
 def test_a_population_that_does_not_fit_is_refused_before_anything_starts(
@@ -356,7 +361,7 @@ def test_a_population_that_does_not_fit_is_refused_before_anything_starts(
     monkeypatch.setattr(memory, "available_host", lambda: 2 * 2**30)  # 2 GiB
     out = tmp_path / "cmp"
     argv = ["compare", "--algos", "td3", "--seeds", "0-9", "--env", "BipedalWalker-v3",
-            "--total-steps", "3000", "--out", str(out)]  # fmt: skip
+            "--total-steps", "3000", "--out", str(out), "--population", "on"]  # fmt: skip
     assert main([*argv, "--max-population", "10"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("td3lab: error: a population of 10 runs of this config needs about")

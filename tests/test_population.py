@@ -169,7 +169,8 @@ WALL = {"wall_time", "updates_per_s"}
 
 def compare_argv(out, algos="td3"):
     argv = ["compare", "--algos", algos, "--seeds", "0-2", "--env", "Pendulum-v1",
-            "--total-steps", "1500", "--out", str(out), "--progress-every", "0"]  # fmt: skip
+            "--total-steps", "1500", "--out", str(out), "--progress-every", "0",
+            "--population", "on"]  # fmt: skip
     for item in TINY:
         argv += ["--set", item]
     return argv
@@ -306,3 +307,65 @@ def test_runs_that_cannot_share_a_population_are_refused_in_one_line(reference, 
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "cannot train as one population" in line
     assert sorted(p.name for p in folder.iterdir()) == ["config.json"]  # nothing written
+
+
+def test_ctrl_c_stops_every_member_with_a_checkpoint(reference, tmp_path):
+    """SIGINT: every member checkpoints where it stands and says interrupted (exit 130);
+    the same command then finishes them as if never stopped."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+    from td3lab.sweep.plan import child_env
+
+    folders = [tmp_path / n for n in MEMBER_NAMES]
+    for folder, seed in zip(folders, range(3), strict=True):
+        folder.mkdir()
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, total_steps=1500, sets=TINY)
+        layout.write_config(folder, cfg.to_dict())
+    child = subprocess.Popen(
+        [sys.executable, "-m", "td3lab", "train", "--resume", *map(str, folders),
+         "--no-progress", "--threads", "1"],
+        env=child_env(1), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 300
+    while not all(layout.resume_step(f) >= 500 for f in folders):
+        assert child.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    if child.returncode == 0:
+        pytest.skip("the population finished before the signal arrived")
+    assert child.returncode == 130, err
+    assert "checkpoints saved, resume with td3lab train --resume" in err
+    steps = {layout.resume_step(f) for f in folders}
+    assert len(steps) == 1 and 500 <= steps.pop() < 1500
+    for f in folders:
+        assert layout.read_status(f).get("status") == "interrupted"
+    assert main(compare_argv(tmp_path)) == 0
+    assert_same_runs(reference, tmp_path, MEMBER_NAMES)
+
+
+def test_runs_that_did_not_train_together_are_not_rolled_back(reference, tmp_path, capsys):
+    """A finished run beside a new one of the same shape: resuming them as one population
+    would retrain the finished one from step 0; refused, and nothing is changed."""
+    import shutil
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    done = tmp_path / "done"
+    shutil.copytree(reference / MEMBER_NAMES[0], done)
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=7, total_steps=1500, sets=TINY)
+    layout.write_config(fresh, cfg.to_dict())
+    before = sorted(p.name for p in layout.checkpoint_dir(done).iterdir())
+    assert main(["train", "--resume", str(done), str(fresh)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "only runs at one step" in line and "resume them one by one" in line
+    assert sorted(p.name for p in layout.checkpoint_dir(done).iterdir()) == before
+    assert sorted(p.name for p in fresh.iterdir()) == ["config.json"]

@@ -41,6 +41,9 @@ SWEEP = [
     "--set", "compile=false", "--set", "precision=fp32",
     "--threads", "1",
 ]  # fmt: skip
+# The tests of one task per run schedule runs one by one; the population test asks for them.
+PER_RUN = ["--population", "off"]
+POPULATIONS = ["--population", "on"]
 VOLATILE = {"wall_time", "updates_per_s"}  # the columns that differ between identical runs
 
 
@@ -170,8 +173,10 @@ def with_signal(proc: subprocess.Popen, signum: int) -> None:
         pass
 
 
-def compare_cmd(out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "td3lab", "compare", *SWEEP, "--out", str(out), *extra]
+def compare_cmd(out: Path, *extra: str, population: bool = False) -> list[str]:
+    per_run = POPULATIONS if population else PER_RUN
+    return [sys.executable, "-m", "td3lab", "compare", *SWEEP, *per_run, "--out", str(out),
+            *extra]  # fmt: skip
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -469,3 +474,52 @@ def test_shared_out_trains_in_place_one_run_at_a_time(cluster: Cluster, tmp_path
         assert f"--out {out.resolve() / run}" in log, log  # trained in place
         assert _finished(out / run) and _newest_checkpoint(out / run) == 1500
     assert not list((out / "logs").glob(".ray-shared-*"))  # the marker is gone
+
+
+def test_a_population_is_one_task_and_gives_the_local_backends_runs(
+    cluster: Cluster, tmp_path
+) -> None:
+    """ddpg's two seeds and td3's two seeds: two populations, one Ray task each, streamed
+    back member by member; a training process killed after a checkpoint reached --out is
+    retried from there. The CSVs are the local backend's populations'."""
+    out, local = tmp_path / "ray", tmp_path / "local"
+    r = subprocess.run(
+        compare_cmd(local, "--workers", "1", population=True),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    killed: list[int] = []
+
+    def killer(stop: threading.Event) -> None:
+        while not stop.is_set() and not killed:
+            procs = _train_processes(cluster.tmp, "td3__seed0+1")
+            if _newest_checkpoint(out / "td3__seed1") >= 1000 and len(procs) == 1:
+                os.kill(procs[0][0], signal.SIGKILL)
+                killed.append(procs[0][0])
+            time.sleep(0.05)
+
+    stop = threading.Event()
+    thread = threading.Thread(target=killer, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        r = subprocess.run(
+            compare_cmd(out, "--backend", "ray", "--address", cluster.address, "--transfer",
+                        "stream", population=True),
+            capture_output=True, text=True, timeout=400, env=cluster.env,
+        )  # fmt: skip
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    print(r.stdout, r.stderr)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "populations: 2 job(s) of 2, 2 run(s)" in r.stdout
+    assert killed and "retried: td3 seed 0" in r.stdout
+    assert "4 trained, 0 skipped" in r.stdout
+    for job in ("ddpg__seed0+1", "td3__seed0+1"):
+        log = (out / "logs" / f"{job}.log").read_text()
+        assert "as one population" in log, log
+    for run in RUNS:
+        assert _finished(out / run), run
+        for name in ("episodes.csv", "evals.csv", "train.csv"):
+            assert rows(out / run / name) == rows(local / run / name), (run, name)
+    assert not list((cluster.tmp / "td3lab-ray").glob("*__seed*"))

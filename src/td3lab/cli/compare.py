@@ -96,11 +96,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--population",
-        choices=("auto", "off"),
+        choices=("auto", "on", "off"),
         default="auto",
-        help="auto (default): runs whose configs differ only in per-agent fields (seed, "
-        "learning rates, tau, gamma, noise) train together as one batched computation, a "
-        "population, each in its own run folder; off: one training per run",
+        help="on: runs whose configs differ only in per-agent fields (seed, learning rates, "
+        "tau, gamma, noise) train together as one batched computation, a population, each "
+        "in its own run folder; auto (default): on where populations are faster (a GPU, or "
+        "a CPU with bfloat16 units), else off; off: one training per run",
     )
     p.add_argument(
         "--max-population",

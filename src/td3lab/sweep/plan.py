@@ -243,7 +243,8 @@ def _folder_state(p: Planned) -> str:
 
 def populations(todo: list[Planned], args: argparse.Namespace) -> list[list[Planned]]:
     """The jobs of a sweep: its unfinished runs grouped into populations (one job each),
-    or each run alone with `--population off`.
+    or each run alone with `--population off`. `auto` forms them where they pay
+    (`population_pays`), `on` wherever they can be formed.
 
     Runs share a population when their configs differ only in `config.PER_AGENT` and
     they are within one checkpoint of each other (a population killed between two
@@ -264,6 +265,9 @@ def populations(todo: list[Planned], args: argparse.Namespace) -> list[list[Plan
     jobs = []
     for group in groups.values():
         cfg = from_dict(group[0].config)
+        if mode == "auto" and not population_pays(cfg):
+            jobs += [[p] for p in group]
+            continue
         for cluster in _by_step(group, cfg.checkpoint_every):
             limit = _fits(cfg, len(cluster), cap)
             n = math.ceil(len(cluster) / limit)
@@ -274,6 +278,22 @@ def populations(todo: list[Planned], args: argparse.Namespace) -> list[list[Plan
                 jobs.append(cluster[start:end])
                 start = end
     return jobs
+
+
+def population_pays(cfg: Any) -> bool:
+    """Whether training runs of `cfg` as one population is expected to be faster than one
+    at a time (docs/speed.md, "Populations"): on a GPU, where one agent uses a sliver of
+    the chip, and on a CPU that runs the update in bfloat16 natively, where one agent
+    leaves most of the matrix units idle. Not on a CPU in float32: there one td3 update
+    already runs at about 0.84 of the machine's float32 matrix-product bound, and
+    populations measured 0.90 × one run's agent-steps/s."""
+    from td3lab.algo.fast import native_bf16, resolve_precision
+    from td3lab.train.loop import resolve_device
+
+    device = resolve_device(cfg.device)
+    if device.type == "cuda":
+        return True
+    return resolve_precision(cfg.precision, device) == "bf16" and native_bf16(device)
 
 
 def _by_step(group: list[Planned], every: int) -> list[list[Planned]]:
@@ -322,20 +342,31 @@ def job_name(job: list[Planned]) -> str:
     return first if len(job) == 1 else f"{first}+{len(job) - 1}"
 
 
-def job_argv(job: list[Planned], args: argparse.Namespace, threads: int) -> list[str]:
-    """The `td3lab train` command of a job. A population resumes all its members' folders
-    (`train --resume RUN RUN ...`), so a new member's config.json is written first: this
-    function writes it."""
+def job_args(
+    job: list[Planned],
+    args: argparse.Namespace,
+    threads: int,
+    folders: list[str] | None = None,
+) -> list[str]:
+    """The arguments of `td3lab train` (after `train`) for a job. A population resumes
+    all its members' folders (`train --resume RUN RUN ...`), so a new member's
+    config.json is written first: this function writes it. `folders` stand in for the
+    members' folders where the job trains somewhere else (a Ray node)."""
     if len(job) == 1:
-        return train_argv(job[0], args, threads)
+        folder = None if folders is None else folders[0]
+        return train_args(job[0], args, threads, folder)
     for p in job:
         if p.state == "new":
             p.folder.mkdir(parents=True, exist_ok=True)
             layout.write_config(p.folder, p.config)
             p.state = "unfinished"
     env = ["--env", args.env_id] if args.env_id is not None else []
-    folders = [str(p.folder) for p in job]
-    return [*TRAIN_COMMAND, "--resume", *folders, *env, "--threads", str(threads), "--no-progress"]
+    folders = [str(p.folder) for p in job] if folders is None else folders
+    return ["--resume", *folders, *env, "--threads", str(threads), "--no-progress"]
+
+
+def job_argv(job: list[Planned], args: argparse.Namespace, threads: int) -> list[str]:
+    return [*TRAIN_COMMAND, *job_args(job, args, threads)]
 
 
 def train_args(

@@ -202,20 +202,32 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+@dataclass
+class MemberFolder:
+    """One run folder of an attempt (a population's attempt has one per member), and
+    what of it has been sent to the driver."""
+
+    name: str
+    folder: Path = Path()
+    sent: dict[str, tuple[int, int, int]] = field(default_factory=dict)
+    sent_checkpoints: set[str] = field(default_factory=set)
+    base_steps: int = 0
+
+
 class Attempt:
-    """One attempt of one run on a node: fetch the folder, train, send files back."""
+    """One attempt of one job (a run, or a population of runs) on a node: fetch the
+    folders, train, send files back. Each member folder says hello and sends under its
+    own run's name; the training's log travels with the first member's files."""
 
     def __init__(self, spec: dict[str, Any], hub: Any) -> None:
         self.spec = spec
         self.hub = hub
-        self.name: str = spec["name"]
+        self.name: str = spec["name"]  # the job's: its log and its temporary folder
+        self.members = [MemberFolder(n) for n in spec["members"]]
         self.id = uuid.uuid4().hex[:12]
         self.node = _node_name()
-        self.sent: dict[str, tuple[int, int, int]] = {}
-        self.sent_checkpoints: set[str] = set()
         self.log_sent = 0
         self.last_sync = self.last_beat = self.last_scan = time.monotonic()
-        self.base_steps = 0
         self.started = time.monotonic()
         self.proc: subprocess.Popen | None = None
         self.tmp: Path | None = None
@@ -231,8 +243,9 @@ class Attempt:
             )
         self.mode = self._mode()
         try:
-            self._call(lambda: self.hub.hello.remote(self.name, self.id, self._info()))
-            files = self._fetch_folder()
+            for m in self.members:
+                self._call(lambda m=m: self.hub.hello.remote(m.name, self.id, self._info()))
+            files = [self._fetch_folder(m.name) for m in self.members]
             self._prepare(files)
             del files
             return self._train()
@@ -268,20 +281,20 @@ class Attempt:
             )
         return "shared" if sees else "stream"
 
-    def _fetch_folder(self) -> dict[str, bytes] | None:
-        """The run folder as the driver holds it now (None in shared mode)."""
+    def _fetch_folder(self, name: str) -> dict[str, bytes] | None:
+        """A run folder as the driver holds it now (None in shared mode)."""
         deadline = time.monotonic() + RESTORE_TIMEOUT_S
         while True:
-            got = self._call(lambda: self.hub.restore.remote(self.name, self.id))
+            got = self._call(lambda: self.hub.restore.remote(name, self.id))
             if got is not None:
                 if got[0] is None:
                     return None
                 return self._call(lambda ref=got[0]: ref, RESTORE_TIMEOUT_S)
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the driver did not send {self.name} within the time limit")
+                raise RuntimeError(f"the driver did not send {name} within the time limit")
             time.sleep(0.2)
 
-    def _prepare(self, files: dict[str, bytes] | None) -> None:
+    def _prepare(self, files: list[dict[str, bytes] | None]) -> None:
         spec = self.spec
         root = Path(tempfile.gettempdir()) / "td3lab-ray"
         root.mkdir(parents=True, exist_ok=True)
@@ -289,28 +302,31 @@ class Attempt:
         self.tmp = Path(tempfile.mkdtemp(prefix=f"{self.name}.", dir=root))
         (self.tmp / "owner").write_text(str(os.getpid()))
         if self.mode == "shared":
-            self.folder = Path(spec["out"]) / self.name
             self.log = layout.sweep_log(spec["out"], self.name)
         else:
-            self.folder = self.tmp / self.name
-            self.folder.mkdir()
             self.log = self.tmp / "train.log"
-            for rel, data in (files or {}).items():
-                path = inside(self.folder, rel)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_bytes(data)
-            # The driver holds these already: only what changes from here on travels back.
-            for rel in travelling_files(self.folder):
-                self.sent[rel.as_posix()] = self._signature(self.folder / rel)
-            self.sent_checkpoints = set(checkpoint_names(self.folder))
+        for m, held in zip(self.members, files, strict=True):
+            if self.mode == "shared":
+                m.folder = Path(spec["out"]) / m.name
+            else:
+                m.folder = self.tmp / m.name
+                m.folder.mkdir()
+                for rel, data in (held or {}).items():
+                    path = inside(m.folder, rel)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_bytes(data)
+                # The driver holds these already: only what changes from here on travels.
+                for rel in travelling_files(m.folder):
+                    m.sent[rel.as_posix()] = self._signature(m.folder / rel)
+                m.sent_checkpoints = set(checkpoint_names(m.folder))
+            m.base_steps = layout.read_progress(m.folder)["steps"]
         self.config_file = None
         if spec["config_toml"] is not None:
             self.config_file = self.tmp / "config.toml"
             self.config_file.write_bytes(spec["config_toml"])
-        self.base_steps = layout.read_progress(self.folder)["steps"]
 
     def _remove_stale(self, root: Path) -> None:
-        """Folders that attempts of this run left behind when their worker was killed."""
+        """Folders that attempts of this job left behind when their worker was killed."""
         for old in root.glob(f"{self.name}.*"):
             try:
                 pid = int((old / "owner").read_text())
@@ -320,9 +336,10 @@ class Attempt:
                 shutil.rmtree(old, ignore_errors=True)
 
     def _argv(self) -> list[str]:
-        resume = layout.is_run_folder(self.folder)
+        resume = all(layout.is_run_folder(m.folder) for m in self.members)
         args = self.spec["resume_args" if resume else "new_args"]
-        swap = {RUN: str(self.folder), CONFIG: str(self.config_file)}
+        swap = {run_placeholder(i): str(m.folder) for i, m in enumerate(self.members)}
+        swap[CONFIG] = str(self.config_file)
         return ["-m", "td3lab", "train", *(swap.get(a, a) for a in args)]
 
     def _train(self) -> dict[str, Any]:
@@ -389,10 +406,10 @@ class Attempt:
         st = path.stat()
         return (st.st_ino, st.st_size, st.st_mtime_ns)
 
-    def _progress(self) -> dict[str, Any]:
-        progress = layout.read_progress(self.folder)
+    def _progress(self, m: MemberFolder) -> dict[str, Any]:
+        progress = layout.read_progress(m.folder)
         elapsed = time.monotonic() - self.started
-        done = progress["steps"] - self.base_steps
+        done = progress["steps"] - m.base_steps
         progress["steps_per_s"] = done / elapsed if elapsed > 0 and done > 0 else None
         return progress
 
@@ -402,49 +419,73 @@ class Attempt:
             return
         self.last_scan = now
         stream = self.mode == "stream"
-        ckpts = checkpoint_names(self.folder) if stream else []
-        new_ckpts = [c for c in ckpts if c not in self.sent_checkpoints]
-        sync = stream and (final or bool(new_ckpts) or now - self.last_sync >= SYNC_S)
+        found = {m.name: checkpoint_names(m.folder) if stream else [] for m in self.members}
+        new = {
+            m.name: [c for c in found[m.name] if c not in m.sent_checkpoints] for m in self.members
+        }
+        sync = stream and (final or any(new.values()) or now - self.last_sync >= SYNC_S)
         if not (sync or final or now - self.last_beat >= HEARTBEAT_S):
             return
-        bundle: dict[str, Any] = {
-            "progress": self._progress(),
-            "final": final,
-            "died": died,
-        }
-        sigs: dict[str, tuple[int, int, int]] = {}
-        if sync:
-            files: dict[str, bytes] = {}
-            # The checkpoints are listed before the CSVs are read: the CSVs sent then hold
-            # at least the rows every checkpoint sent has seen.
-            for rel in travelling_files(self.folder):
-                key = rel.as_posix()
-                if key.startswith(f"{layout.CHECKPOINTS}/") and Path(key).name not in new_ckpts:
-                    continue
-                try:
-                    sig = self._signature(self.folder / rel)
-                    if self.sent.get(key) == sig:
-                        continue
-                    files[key] = (self.folder / rel).read_bytes()
-                except FileNotFoundError:  # an old checkpoint removed meanwhile
-                    continue
-                sigs[key] = sig
-            bundle["files"] = files
-            if new_ckpts or final:
-                bundle["kept"] = ckpts
-            log = self.log.read_bytes()
-            if len(log) > self.log_sent:
+        log = self.log.read_bytes() if sync else b""
+        sent_log = 0
+        for i, m in enumerate(self.members):
+            bundle: dict[str, Any] = {
+                "progress": self._progress(m),
+                "final": final,
+                "died": died,
+            }
+            sigs = self._files(m, bundle, found[m.name], new[m.name], final) if sync else {}
+            if sync and i == 0 and len(log) > self.log_sent:
                 bundle["log"] = log[self.log_sent :]
-        push = self.hub.push
-        if not self._call(lambda: push.remote(self.name, self.id, bundle), PUSH_TIMEOUT_S):
-            self._kill_child()
-            raise RuntimeError(f"attempt {self.id} of {self.name} was superseded")
+                bundle["log_name"] = self.name
+                sent_log = len(bundle["log"])
+            send = self.hub.push.remote
+            if not self._call(lambda b=bundle, n=m.name, f=send: f(n, self.id, b), PUSH_TIMEOUT_S):
+                self._kill_child()
+                raise RuntimeError(f"attempt {self.id} of {m.name} was superseded")
+            if sync:
+                m.sent.update(sigs)
+                keys = self._ckpt_keys(found[m.name])
+                m.sent_checkpoints.update(Path(k).name for k in sigs if k in keys)
         self.last_beat = now
         if sync:
             self.last_sync = now
-            self.sent.update(sigs)
-            self.sent_checkpoints.update(Path(k).name for k in sigs if k in self._ckpt_keys(ckpts))
-            self.log_sent += len(bundle.get("log", b""))
+            self.log_sent += sent_log
+
+    def _files(
+        self,
+        m: MemberFolder,
+        bundle: dict[str, Any],
+        ckpts: list[str],
+        new_ckpts: list[str],
+        final: bool,
+    ) -> dict[str, tuple[int, int, int]]:
+        """The member's changed files into `bundle`; their signatures once sent."""
+        files: dict[str, bytes] = {}
+        sigs: dict[str, tuple[int, int, int]] = {}
+        # The checkpoints are listed before the CSVs are read: the CSVs sent then hold
+        # at least the rows every checkpoint sent has seen.
+        for rel in travelling_files(m.folder):
+            key = rel.as_posix()
+            if key.startswith(f"{layout.CHECKPOINTS}/") and Path(key).name not in new_ckpts:
+                continue
+            try:
+                sig = self._signature(m.folder / rel)
+                if m.sent.get(key) == sig:
+                    continue
+                files[key] = (m.folder / rel).read_bytes()
+            except FileNotFoundError:  # an old checkpoint removed meanwhile
+                continue
+            sigs[key] = sig
+        bundle["files"] = files
+        if new_ckpts or final:
+            bundle["kept"] = ckpts
+        return sigs
+
+
+def run_placeholder(i: int) -> str:
+    """The train argument that stands for member i's folder on the node."""
+    return RUN if i == 0 else f"@RUN{i}@"
 
 
 @ray.remote(max_retries=DEFAULT_RETRIES, retry_exceptions=[TrainingDied])
@@ -464,6 +505,7 @@ class RunState:
     attempts: list[dict[str, Any]] = field(default_factory=list)
     progress: dict[str, Any] = field(default_factory=dict)
     snapshot: Any = None  # the ObjectRef of the folder sent to the current attempt
+    log: str = ""  # the name of its job's log (the run's own, or its population's)
     outcome: tuple[bool, str, str] | None = None  # ok, why, exit text
 
     @property
@@ -590,10 +632,13 @@ def run(args: argparse.Namespace) -> int:
             )
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
+    jobs = planning.populations(todo, args)
     head = planning.plan_line(runs, out)
-    per_run = f"each run {opts['threads']} CPU(s) × {opts['threads']} thread(s)"
+    per_run = f"each task {opts['threads']} CPU(s) × {opts['threads']} thread(s)"
     if any(_gpus(p) for p in todo):
         per_run += " + 1 GPU"
+    if any(len(job) > 1 for job in jobs):
+        head += f"\n  {planning.population_line(jobs)}; one Ray task each"
     if args.dry_run or not todo:
         print(f"{head}; " + (f"Ray: {per_run}" if todo else "nothing to run"), flush=True)
         if args.dry_run:
@@ -630,7 +675,7 @@ def run(args: argparse.Namespace) -> int:
         layout.sweep_logs(out).mkdir(parents=True, exist_ok=True)
         lock = layout.lock_sweep(out)
         try:
-            return Sweep(args, runs, todo, out, opts).run()
+            return Sweep(args, runs, jobs, out, opts).run()
         finally:
             if lock is not None:
                 lock.close()
@@ -646,13 +691,14 @@ class Sweep:
         self,
         args: argparse.Namespace,
         runs: list[Planned],
-        todo: list[Planned],
+        jobs: list[list[Planned]],
         out: Path,
         opts: dict[str, Any],
     ) -> None:
         self.args, self.runs, self.out, self.opts = args, runs, out, opts
         self.tally = Tally(runs, out)
-        self.pending = list(todo)
+        self.pending = list(jobs)
+        todo = [p for job in jobs for p in job]
         self.states = {p.folder.name: RunState(p) for p in todo}
         self.running: dict[str, RunState] = {}
         self.token = uuid.uuid4().hex
@@ -664,13 +710,21 @@ class Sweep:
         self.total = sum(p.total_steps - self.start[p.folder.name] for p in todo)
 
     # ---------------------------------------------------------------- setup
-    def _spec(self, p: Planned) -> dict[str, Any]:
+    def _spec(self, job: list[Planned]) -> dict[str, Any]:
         args, threads = self.args, self.opts["threads"]
         config = CONFIG if args.config is not None else None
+        if len(job) == 1:
+            (p,) = job
+            new = planning.train_args(p, args, threads, RUN, config, state="new")
+            resume = planning.train_args(p, args, threads, RUN, config, state="unfinished")
+        else:  # a population: every member's folder holds its config.json from here on
+            folders = [run_placeholder(i) for i in range(len(job))]
+            new = resume = planning.job_args(job, args, threads, folders)
         return {
-            "name": p.folder.name,
-            "new_args": planning.train_args(p, args, threads, RUN, config, state="new"),
-            "resume_args": planning.train_args(p, args, threads, RUN, config, state="unfinished"),
+            "name": planning.job_name(job),
+            "members": [p.folder.name for p in job],
+            "new_args": new,
+            "resume_args": resume,
             "threads": threads,
             "config_toml": self.config_toml,
             "out": str(self.out.resolve()),
@@ -680,16 +734,19 @@ class Sweep:
             "version": td3lab.__version__,
         }
 
-    def _submit(self, p: Planned) -> None:
-        st = self.states[p.folder.name]
-        st.ref = train_task.options(
+    def _submit(self, job: list[Planned]) -> None:
+        spec = self._spec(job)
+        ref = train_task.options(
             num_cpus=self.opts["threads"],
-            num_gpus=_gpus(p),
+            num_gpus=_gpus(job[0]),
             max_retries=self.opts["retries"],
             retry_exceptions=[TrainingDied],
-            name=f"td3lab:{p.folder.name}",
-        ).remote(self._spec(p), self.hub)
-        self.running[st.name] = st
+            name=f"td3lab:{spec['name']}",
+        ).remote(spec, self.hub)
+        for p in job:
+            st = self.states[p.folder.name]
+            st.ref, st.log = ref, spec["name"]
+            self.running[st.name] = st
 
     # ---------------------------------------------------------------- events
     def _on_hello(self, st: RunState, attempt: str, info: dict[str, Any]) -> None:
@@ -734,7 +791,7 @@ class Sweep:
         if "files" in bundle:
             write_files(st.p.folder, bundle["files"], bundle.get("kept"))
         if bundle.get("log"):
-            append_bytes(layout.sweep_log(self.out, st.name), bundle["log"])
+            append_bytes(layout.sweep_log(self.out, st.log), bundle["log"])
         st.progress = bundle.get("progress") or st.progress
         if bundle.get("died"):
             st.attempts[-1]["ended"] = bundle["died"]
@@ -759,17 +816,20 @@ class Sweep:
     # ---------------------------------------------------------------- outcomes
     def _collect(self, timeout: float = 0.0) -> list[RunState]:
         """The running tasks that have ended, each with its outcome."""
-        refs = {st.ref: st for st in self.running.values()}
+        refs: dict[Any, list[RunState]] = {}
+        for st in self.running.values():
+            refs.setdefault(st.ref, []).append(st)
         if not refs:
             return []
         ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=timeout)
         ended = []
         for ref in ready:
-            st = refs[ref]
+            members = refs[ref]
+            st = members[0]
             try:
                 result = ray.get(ref, timeout=CALL_TIMEOUT_S)
                 rc = result["returncode"]
-                why = planning.last_line(layout.sweep_log(self.out, st.name))
+                why = planning.last_line(layout.sweep_log(self.out, st.log))
                 st.outcome = (rc == 0, why, f"exit {rc}")
             except ray.exceptions.TaskCancelledError:
                 st.outcome = (False, "cancelled", "cancelled")
@@ -785,7 +845,9 @@ class Sweep:
                 text = str(e).strip().splitlines()
                 first = text[0][:200] if text else ""
                 st.outcome = (False, f"{type(e).__name__}: {first}", "lost")
-            ended.append(st)
+            for other in members:
+                other.outcome = st.outcome
+            ended += members
         return ended
 
     def _finish(self, ended: list[RunState]) -> None:
@@ -867,9 +929,11 @@ class Sweep:
         previous = signal.signal(signal.SIGTERM, planning.raise_interrupt)
         try:
             while self.pending or self.running:
-                cap = self.opts["max_concurrent"] or len(self.pending) + len(self.running)
-                while self.pending and len(self.running) < cap:
+                tasks = len({id(st.ref) for st in self.running.values()})
+                cap = self.opts["max_concurrent"] or len(self.pending) + tasks
+                while self.pending and tasks < cap:
                     self._submit(self.pending.pop(0))
+                    tasks += 1
                 got = self._drain()
                 ended = self._collect()
                 if ended:

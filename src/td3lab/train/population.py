@@ -78,6 +78,7 @@ class Population:
         steps = [
             {layout.checkpoint_step(p.name) for p in layout.list_checkpoints(run)} for run in runs
         ]
+        _check_together(runs, steps, configs)
         common = set.intersection(*steps) if all(steps) else set()
         until = max(common) if common else 0
         while True:
@@ -225,6 +226,27 @@ class Population:
 
     def wall_time(self) -> float:
         return max(m.wall_time() for m in self.members)
+
+
+def _check_together(runs: list[Path], steps: list[set[int]], configs: list[Config]) -> None:
+    """Refuse runs that did not train together: one finished and another not, or latest
+    checkpoints further apart than the one checkpoint a kill between two members'
+    writes leaves. Rolling such a run back to the others' step would lose its work."""
+    latest = [max(s, default=0) for s in steps]
+    every = configs[0].checkpoint_every
+    if max(latest) - min(latest) > every:
+        ahead, behind = latest.index(max(latest)), latest.index(min(latest))
+        raise UsageError(
+            f"{runs[ahead]} is at step {latest[ahead]:,} and {runs[behind]} at "
+            f"{latest[behind]:,}: only runs at one step (or one checkpoint apart, after a "
+            "kill) resume as one population; resume them one by one"
+        )
+    finished = [
+        layout.read_status(r).finished(c.total_steps) for r, c in zip(runs, configs, strict=True)
+    ]
+    if any(finished) and not all(finished):
+        done = runs[finished.index(True)]
+        raise UsageError(f"{done} has finished and the others have not; resume them one by one")
 
 
 def check_population_fits(configs: list[Config]) -> None:
