@@ -204,6 +204,28 @@ def assert_same_runs(a, b, names):
 MEMBER_NAMES = [f"td3__seed{s}" for s in range(3)]
 
 
+def start_population(root):
+    """The three members' folders under `root`, with their configs, and the population's
+    `td3lab train --resume` started on them (its stderr piped)."""
+    import subprocess
+    import sys
+
+    from td3lab.runfolder import layout
+    from td3lab.sweep.plan import child_env
+
+    folders = [root / n for n in MEMBER_NAMES]
+    for folder, seed in zip(folders, range(3), strict=True):
+        folder.mkdir()
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, total_steps=1500, sets=TINY)
+        layout.write_config(folder, cfg.to_dict())
+    child = subprocess.Popen(
+        [sys.executable, "-m", "td3lab", "train", "--resume", *map(str, folders),
+         "--no-progress", "--threads", "1"],
+        env=child_env(1), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    return folders, child
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """One uninterrupted population of three td3 seeds on Pendulum-v1."""
@@ -232,25 +254,13 @@ def test_a_killed_population_resumes_exactly(reference, tmp_path):
     the same compare command gives the rows and final weights of a run never stopped."""
     import random
     import signal
-    import subprocess
-    import sys
     import time
 
     from td3lab.cli import main
     from td3lab.runfolder import layout
-    from td3lab.sweep.plan import child_env
 
     assert main([*compare_argv(tmp_path), "--dry-run"]) == 0
-    folders = [tmp_path / n for n in MEMBER_NAMES]
-    for folder, seed in zip(folders, range(3), strict=True):
-        folder.mkdir()
-        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, total_steps=1500, sets=TINY)
-        layout.write_config(folder, cfg.to_dict())
-    child = subprocess.Popen(
-        [sys.executable, "-m", "td3lab", "train", "--resume", *map(str, folders),
-         "--no-progress", "--threads", "1"],
-        env=child_env(1), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    folders, child = start_population(tmp_path)
     deadline = time.monotonic() + 300
     wanted = layout.checkpoint_name(1000)
     while not all((layout.checkpoint_dir(f) / wanted).exists() for f in folders):
@@ -258,7 +268,7 @@ def test_a_killed_population_resumes_exactly(reference, tmp_path):
         time.sleep(0.02)
     time.sleep(random.uniform(0, 0.3))
     child.send_signal(signal.SIGKILL)
-    child.wait()
+    child.communicate()
     if not layout.read_status(folders[0]).finished(1500):
         for f in folders[1:]:
             (layout.checkpoint_dir(f) / wanted).unlink()
@@ -313,24 +323,12 @@ def test_ctrl_c_stops_every_member_with_a_checkpoint(reference, tmp_path):
     """SIGINT: every member checkpoints where it stands and says interrupted (exit 130);
     the same command then finishes them as if never stopped."""
     import signal
-    import subprocess
-    import sys
     import time
 
     from td3lab.cli import main
     from td3lab.runfolder import layout
-    from td3lab.sweep.plan import child_env
 
-    folders = [tmp_path / n for n in MEMBER_NAMES]
-    for folder, seed in zip(folders, range(3), strict=True):
-        folder.mkdir()
-        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, total_steps=1500, sets=TINY)
-        layout.write_config(folder, cfg.to_dict())
-    child = subprocess.Popen(
-        [sys.executable, "-m", "td3lab", "train", "--resume", *map(str, folders),
-         "--no-progress", "--threads", "1"],
-        env=child_env(1), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    folders, child = start_population(tmp_path)
     deadline = time.monotonic() + 300
     while not all(layout.resume_step(f) >= 500 for f in folders):
         assert child.poll() is None and time.monotonic() < deadline

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from td3lab.algo import fast, td3
-from td3lab.algo.networks import Actor, Critics, policy_forward, policy_layers
+from td3lab.algo.networks import Actor, Critics, policy_layers
 from td3lab.algo.td3 import Batch
 from td3lab.checks import check_generator, is_count, need
 from td3lab.config import Config
@@ -59,8 +59,7 @@ class TD3Agent:
         self.stats = UpdateStats(self.device)
         self.precision = fast.resolve_precision(cfg.precision, self.device)  # fp32 or bf16
         self._layers = policy_layers(self.actor)
-        on_cpu = self.device.type == "cpu"
-        self._numpy_policy = fast.NumpyPolicy(self._layers, cfg.network) if on_cpu else None
+        self._act = fast.acting(self._layers, cfg.network, self.device)
         self._compiled: fast.Compiled | None = None
         if cfg.compile:
             reason = fast.compiler_missing(self.device)
@@ -93,11 +92,7 @@ class TD3Agent:
     def policy(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action μ(s) for one observation, as a NumPy array: what acting in an
         environment asks for (through NumPy on a CPU)."""
-        if self._numpy_policy is not None:
-            return self._numpy_policy(obs)
-        with torch.no_grad():
-            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-            return policy_forward(self._layers, obs_t, self.cfg.network).cpu().numpy()
+        return self._act(obs)
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

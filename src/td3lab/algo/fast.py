@@ -103,6 +103,20 @@ class NumpyPolicy:
         return policy_forward(self.layers, np.asarray(obs, dtype=np.float32), self.spec)
 
 
+def acting(layers: list[PolicyLayer], spec: NetworkConfig, device: torch.device) -> Callable:
+    """μ(s) of observations `[..., obs_dim]` as a NumPy array, for acting in environments:
+    through NumPy on a CPU, else `policy_forward` on the device."""
+    if device.type == "cpu":
+        return NumpyPolicy(layers, spec)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+            return policy_forward(layers, obs_t, spec).cpu().numpy()
+
+    return act
+
+
 # ---------------------------------------------------------------- Adam in the graph
 class AdamState(NamedTuple):
     """One Adam optimizer's tensors for one step, passed to a compiled stage as arguments."""

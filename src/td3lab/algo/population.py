@@ -26,7 +26,7 @@ from torch import nn
 
 from td3lab.algo import fast, td3
 from td3lab.algo.agent import NETWORKS, TD3Agent
-from td3lab.algo.networks import Actor, Critics, policy_forward, policy_layers
+from td3lab.algo.networks import Actor, Critics, policy_layers
 from td3lab.algo.td3 import Batch
 from td3lab.config import Config, population_key
 from td3lab.text import warn_once
@@ -241,8 +241,7 @@ class PopulationAgent:
             self.sums[i] = agent.stats.sums
             agent.stats.sums = self.sums[i]  # the agent's statistics are its row of these
         self._layers = policy_layers(self.actor)
-        on_cpu = self.device.type == "cpu"
-        self._numpy_policy = fast.NumpyPolicy(self._layers, spec) if on_cpu else None
+        self._act = fast.acting(self._layers, spec, self.device)
         self._compiled: fast.Compiled | None = None
         if cfg.compile and first.compiled:
             self._compiled = fast.Compiled(self.device, critic_stage, full_stage)
@@ -264,11 +263,7 @@ class PopulationAgent:
     def policy(self, obs: np.ndarray) -> np.ndarray:
         """μ(s) of every agent: observations `[K, E, obs_dim]` (E per agent) to actions
         `[K, E, act_dim]`, as NumPy arrays, with batch norm in eval mode."""
-        if self._numpy_policy is not None:
-            return self._numpy_policy(obs)
-        with torch.no_grad():
-            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-            return policy_forward(self._layers, obs_t, self.cfg.network).cpu().numpy()
+        return self._act(obs)
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -301,7 +296,6 @@ class PopulationAgent:
                 warn_once(f"{e}; the update runs eagerly")
                 self._compiled = None
                 self._share_engine()
-                critic_adam = self.critic_adam.state()
         if self._compiled is None:
             if full:
                 full_stage(

@@ -489,16 +489,7 @@ class Trainer:
         self.write_status("running")
 
     def _catch_signals(self) -> dict[int, Any]:
-        def stop(signum: int, frame: Any) -> None:
-            self.stop_signal = signum
-
-        old = {}
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            try:
-                old[signum] = signal.signal(signum, stop)
-            except ValueError:  # not the main thread: signals stay with the caller
-                pass
-        return old
+        return catch_signals(self)
 
     # ---------------------------------------------------------------- run folder
     def _open_logs(self) -> None:
@@ -735,6 +726,22 @@ class Trainer:
         for name, header in layout.LOGS.items():
             truncate_rows(layout.log_path(run, name), header, rows[name])
         self._settle = ([], [])
+
+
+def catch_signals(owner: Any) -> dict[int, Any]:
+    """SIGINT and SIGTERM set `owner.stop_signal`, which the loop checks at every step;
+    the handlers they replace, to put back."""
+
+    def stop(signum: int, frame: Any) -> None:
+        owner.stop_signal = signum
+
+    old = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old[signum] = signal.signal(signum, stop)
+        except ValueError:  # not the main thread: signals stay with the caller
+            pass
+    return old
 
 
 def expected_counts(cfg: Config, step: int) -> dict[str, int]:

@@ -31,7 +31,7 @@ from td3lab.errors import RunFailed, UsageError
 from td3lab.runfolder import layout
 from td3lab.train.envs import make_env
 from td3lab.train.evaluation import evaluate_population
-from td3lab.train.loop import Interrupted, Trainer
+from td3lab.train.loop import Interrupted, Trainer, catch_signals
 from td3lab.train.memory import check_fits
 
 
@@ -124,7 +124,7 @@ class Population:
                 m.write_status("running")
                 m._begin_episode()
                 m.last_log = (time.perf_counter(), m.agent.updates)
-            handlers = self._catch_signals()
+            handlers = catch_signals(self)
             while self.step < cfg.total_steps:
                 if self.stop_signal is not None:
                     self.save_checkpoints()
@@ -203,18 +203,6 @@ class Population:
             m.save_checkpoint(prune=False)
         for m in self.members:
             m._prune()
-
-    def _catch_signals(self) -> dict[int, Any]:
-        def stop(signum: int, frame: Any) -> None:
-            self.stop_signal = signum
-
-        old = {}
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            try:
-                old[signum] = signal.signal(signum, stop)
-            except ValueError:  # not the main thread: signals stay with the caller
-                pass
-        return old
 
     def _failed(self, error: OSError) -> RunFailed:
         failures = [m._failed(error) for m in self.members]
