@@ -367,3 +367,22 @@ def test_runs_that_did_not_train_together_are_not_rolled_back(reference, tmp_pat
     assert "only runs at one step" in line and "resume them one by one" in line
     assert sorted(p.name for p in layout.checkpoint_dir(done).iterdir()) == before
     assert sorted(p.name for p in fresh.iterdir()) == ["config.json"]
+
+
+def test_bf16_population_update_is_each_agents_bf16_update():
+    """In bf16 the population computes each agent's bf16 update (same casts, same order of
+    the batched products' members), up to rounding of the stacked products."""
+    solo = make_agents("td3", MEMBERS, mode=("bf16", False))
+    pop = PopulationAgent(make_agents("td3", MEMBERS, mode=("bf16", False)))
+    for u in range(2):
+        bs = batches(len(MEMBERS), seed=u)
+        for agent, b in zip(solo, bs, strict=True):
+            agent.update(b)
+        pop.update(stack(bs))
+    for i, alone in enumerate(solo):
+        pop.write_member(i)
+        a, m = alone.state_dict(), pop.agents[i].state_dict()
+        for name in ("actor", "critics"):
+            for key, t in a[name].items():
+                assert torch.allclose(m[name][key], t, atol=1e-4), (i, name, key)
+        assert torch.allclose(m["stats"]["sums"], a["stats"]["sums"], rtol=1e-3)
