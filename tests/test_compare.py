@@ -63,7 +63,8 @@ FAKE_TRAIN = textwrap.dedent(
         state = "running" if failed else "interrupted" if stopped else "finished"
         status = {"status": state, "algo": cfg["algo"], "seed": cfg["seed"],
                   "total_steps": cfg["total_steps"],
-                  "steps_done": 0 if failed or stopped else cfg["total_steps"]}
+                  "steps_done": 0 if failed or stopped else cfg["total_steps"],
+                  "population": [o.name for o, _ in runs] if len(runs) > 1 else None}
         (out / "run.json").write_text(json.dumps(status))
         code = "boom: fake failure" if failed else 130 if stopped else code
     sys.exit(code)
@@ -376,3 +377,25 @@ def test_a_population_that_does_not_fit_is_refused_before_anything_starts(
     assert main(argv) == 0
     sizes = [c["argv"].index("--env") - 1 for c in calls(fake)]
     assert sum(sizes) == 10 and max(sizes) <= fits and max(sizes) - min(sizes) <= 1
+
+
+def test_a_started_population_is_formed_again_as_it_was(fake: Path, tmp_path: Path) -> None:
+    """Runs that trained as populations of 2 resume as those populations, whatever this
+    command's --max-population; a run that went on alone stays alone."""
+    out = tmp_path / "cmp"
+    argv = ["compare", "--algos", "td3", "--seeds", "0-3", "--env", "Pendulum-v1",
+            "--total-steps", "3000", "--out", str(out), "--population", "on"]  # fmt: skip
+    assert main([*argv, "--max-population", "2"]) == 0
+    first = [c["argv"][1:3] for c in calls(fake)]
+    assert len(first) == 2
+    for seed in range(4):
+        status_file = out / f"td3__seed{seed}" / "run.json"
+        status = json.loads(status_file.read_text())
+        status.update(status="interrupted", steps_done=1000)
+        if seed == 3:
+            status["population"] = None  # continued alone by `train --resume` meanwhile
+        status_file.write_text(json.dumps(status))
+    assert main(argv) == 0
+    again = [c["argv"] for c in calls(fake)[2:]]
+    assert sorted(a[1:3] if len(a) > 2 and a[2].startswith(str(out)) else a[1:2]
+                  for a in again) == sorted([first[0], [first[1][0]], [first[1][1]]])  # fmt: skip

@@ -364,7 +364,8 @@ def test_runs_that_did_not_train_together_are_not_rolled_back(reference, tmp_pat
     before = sorted(p.name for p in layout.checkpoint_dir(done).iterdir())
     assert main(["train", "--resume", str(done), str(fresh)]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
-    assert "only runs at one step" in line and "resume them one by one" in line
+    assert "did not train in a population of exactly these runs" in line
+    assert "resume them one by one" in line
     assert sorted(p.name for p in layout.checkpoint_dir(done).iterdir()) == before
     assert sorted(p.name for p in fresh.iterdir()) == ["config.json"]
 
@@ -386,3 +387,26 @@ def test_bf16_population_update_is_each_agents_bf16_update():
             for key, t in a[name].items():
                 assert torch.allclose(m[name][key], t, atol=1e-4), (i, name, key)
         assert torch.allclose(m["stats"]["sums"], a["stats"]["sums"], rtol=1e-3)
+
+
+def test_a_config_naming_a_module_needs_the_users_env(tmp_path, capsys):
+    """Resuming a population reads each member's config.json: an environment id that names
+    a module to import (module:Env) is refused unless the user gives the same --env, before
+    any environment is made."""
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    folders = []
+    for seed in (0, 1):
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=seed, total_steps=1500, sets=TINY)
+        values = cfg.to_dict()
+        values["env_id"] = "td3lab_no_such_module:Env"
+        folder = tmp_path / f"m{seed}"
+        folder.mkdir()
+        layout.write_config(folder, values)
+        folders.append(str(folder))
+    assert main(["train", "--resume", *folders]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "--env" in line
+    assert main(["train", "--resume", folders[0], folders[0] + "/."]) == 2
+    assert "twice" in capsys.readouterr().err

@@ -118,7 +118,12 @@ def _train(args: argparse.Namespace) -> int:
             raise UsageError(
                 "--resume takes its config from the run folder; drop the other options"
             )
-        runs = list(dict.fromkeys(args.resume))
+        runs = args.resume
+        seen: dict[Path, Path] = {}
+        for run in runs:
+            if run.resolve() in seen:
+                raise UsageError(f"--resume names {run} twice")
+            seen[run.resolve()] = run
         if len(runs) > 1:
             return _train_population(runs, args)
         (run,) = runs

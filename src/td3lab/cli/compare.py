@@ -122,7 +122,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="auto, or HOST:PORT of the head node (default: RAY_ADDRESS, else the cluster "
         "started on this machine, else a Ray instance on this machine alone)",
     )
-    ray.add_argument("--max-concurrent", type=int, help="at most this many runs at once")
+    ray.add_argument(
+        "--max-concurrent",
+        type=int,
+        help="at most this many tasks at once (a task trains one run, or one population)",
+    )
     ray.add_argument(
         "--max-retries",
         type=int,

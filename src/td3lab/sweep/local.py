@@ -107,11 +107,13 @@ def run(args: argparse.Namespace) -> int:
                         elapsed,
                         last_line(log),
                         f"exit {proc.returncode}",
+                        log=log,
                     )
     except KeyboardInterrupt:
         _stop(running)
         print(
-            f"td3lab compare: interrupted; {len(running)} run(s) stopped. "
+            f"td3lab compare: interrupted; {sum(len(j) for j, _, _ in running.values())} "
+            "run(s) stopped. "
             "Rerun the same command to continue.",
             file=sys.stderr,
         )

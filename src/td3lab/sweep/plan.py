@@ -241,16 +241,19 @@ def _folder_state(p: Planned) -> str:
     return "finished" if finished else "unfinished"
 
 
-def populations(todo: list[Planned], args: argparse.Namespace) -> list[list[Planned]]:
+def populations(
+    todo: list[Planned], args: argparse.Namespace, local: bool = True
+) -> list[list[Planned]]:
     """The jobs of a sweep: its unfinished runs grouped into populations (one job each),
-    or each run alone with `--population off`. `auto` forms them where they pay
-    (`population_pays`), `on` wherever they can be formed.
+    or each run alone with `--population off`. `auto` forms new populations where they
+    pay (`population_pays`), `on` wherever they can be formed.
 
-    Runs share a population when their configs differ only in `config.PER_AGENT` and
-    they are within one checkpoint of each other (a population killed between two
-    members' checkpoints); every other difference makes separate populations, never a
-    wrong one. A group larger than `--max-population`, or than fits in memory, is split
-    into populations of sizes as even as possible."""
+    Runs share a population when their configs differ only in `config.PER_AGENT`; every
+    other difference makes separate populations, never a wrong one. A population that has
+    started (its members' run.json name it) is formed again exactly, so that it resumes
+    exactly; a run started alone stays alone. New runs are split into populations of
+    sizes as even as possible, at most `--max-population` or as many as fit in memory
+    (`local`: this machine's; a Ray cluster's nodes check their own)."""
     from td3lab.config import from_dict, population_key
 
     mode = getattr(args, "population", None) or "auto"
@@ -264,20 +267,48 @@ def populations(todo: list[Planned], args: argparse.Namespace) -> list[list[Plan
         groups.setdefault(population_key(p.config), []).append(p)
     jobs = []
     for group in groups.values():
-        cfg = from_dict(group[0].config)
-        if mode == "auto" and not population_pays(cfg):
-            jobs += [[p] for p in group]
+        fresh, started = _started(group)
+        jobs += started
+        if not fresh:
             continue
-        for cluster in _by_step(group, cfg.checkpoint_every):
-            limit = _fits(cfg, len(cluster), cap)
-            n = math.ceil(len(cluster) / limit)
-            size, extra = divmod(len(cluster), n)
-            start = 0
-            for i in range(n):
-                end = start + size + (i < extra)
-                jobs.append(cluster[start:end])
-                start = end
+        cfg = from_dict(fresh[0].config)
+        if mode == "auto" and not population_pays(cfg):
+            jobs += [[p] for p in fresh]
+            continue
+        limit = _fits(cfg, len(fresh), cap, local)
+        n = math.ceil(len(fresh) / limit)
+        size, extra = divmod(len(fresh), n)
+        start = 0
+        for i in range(n):
+            end = start + size + (i < extra)
+            jobs.append(fresh[start:end])
+            start = end
     return jobs
+
+
+def _started(group: list[Planned]) -> tuple[list[Planned], list[list[Planned]]]:
+    """The runs of a group that have not started, and the jobs of those that have: each
+    started population whose members are all here, as it was; every other started run
+    alone."""
+    fresh, by_marker, alone = [], {}, []
+    for p in group:
+        status = layout.read_status(p.folder)
+        if status.values is None and not layout.list_checkpoints(p.folder):
+            fresh.append(p)
+            continue
+        names = status.get("population")
+        if isinstance(names, list) and len(names) > 1:
+            by_marker.setdefault(json.dumps(names), []).append(p)
+        else:
+            alone.append([p])
+    jobs = []
+    for marker, members in by_marker.items():
+        names = json.loads(marker)
+        if sorted(p.folder.name for p in members) == sorted(names):
+            jobs.append(sorted(members, key=lambda p: names.index(p.folder.name)))
+        else:  # some members finished, are elsewhere, or went on alone
+            alone += [[p] for p in members]
+    return fresh, jobs + alone
 
 
 def population_pays(cfg: Any) -> bool:
@@ -286,32 +317,26 @@ def population_pays(cfg: Any) -> bool:
     the chip, and on a CPU that runs the update in bfloat16 natively, where one agent
     leaves most of the matrix units idle. Not on a CPU in float32: there one td3 update
     already runs at about 0.84 of the machine's float32 matrix-product bound, and
-    populations measured 0.90 × one run's agent-steps/s."""
+    populations measured 0.90 × one run's agent-steps/s. Judged from the config and this
+    machine (for Ray: the driver's), without requiring the device to be here."""
+    import torch
+
     from td3lab.algo.fast import native_bf16, resolve_precision
-    from td3lab.train.loop import resolve_device
 
-    device = resolve_device(cfg.device)
-    if device.type == "cuda":
+    device = str(cfg.device)
+    if device.startswith("cuda") or (device == "auto" and torch.cuda.is_available()):
         return True
-    return resolve_precision(cfg.precision, device) == "bf16" and native_bf16(device)
+    cpu = torch.device("cpu")
+    return resolve_precision(cfg.precision, cpu) == "bf16" and native_bf16(cpu)
 
 
-def _by_step(group: list[Planned], every: int) -> list[list[Planned]]:
-    """The runs of a group in clusters whose latest checkpoints are at most one
-    checkpoint apart: those a population can resume together."""
-    steps = {p.folder: layout.resume_step(p.folder) for p in group}
-    clusters, left = [], list(group)
-    while left:
-        low = min(steps[p.folder] for p in left)
-        cluster = [p for p in left if steps[p.folder] <= low + max(every, 0)]
-        clusters.append(cluster)
-        left = [p for p in left if p not in cluster]
-    return clusters
-
-
-def _fits(cfg: Any, size: int, cap: int | None) -> int:
-    """The largest population of `cfg`'s runs to form: `cap`, refused with one line when
-    that many would not fit in memory; else as many as fit."""
+def _fits(cfg: Any, size: int, cap: int | None, local: bool) -> int:
+    """The largest population of `cfg`'s runs to form: `cap`, refused here with one line
+    when that many would not fit in this machine's memory; else as many as fit (on a Ray
+    cluster, whose nodes this machine cannot measure: all of them, each node's training
+    refusing what does not fit there)."""
+    if not local:
+        return cap or size
     from td3lab.train.envs import make_env
     from td3lab.train.loop import resolve_device
     from td3lab.train.memory import check_fits, max_population

@@ -177,8 +177,10 @@ class Tally:
         why: str,
         exit_text: str,
         suffix: str = "",
+        log: Path | None = None,
     ) -> None:
-        """Judge a run that ended by its run.json, as `td3lab train` left it."""
+        """Judge a run that ended by its run.json, as `td3lab train` left it. `log`: its
+        job's log (a population's is shared), by default the run's own."""
         status = layout.read_status(p.folder)
         if ok and status.get("status") == "finished":
             self.results["finished"].append(p)
@@ -189,7 +191,7 @@ class Tally:
             self.report(p, f"stopped by a signal at {_steps(p)} steps after {elapsed}{suffix}")
         else:
             self.results["failed"].append(p)
-            log = layout.sweep_log(self.out, p.folder.name)
+            log = log or layout.sweep_log(self.out, p.folder.name)
             self.report(
                 p,
                 f"FAILED ({exit_text}, {status.get('status', 'no run.json')}, "

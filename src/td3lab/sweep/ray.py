@@ -427,30 +427,41 @@ class Attempt:
         if not (sync or final or now - self.last_beat >= HEARTBEAT_S):
             return
         log = self.log.read_bytes() if sync else b""
-        sent_log = 0
+        bundles, sigs = [], []
         for i, m in enumerate(self.members):
-            bundle: dict[str, Any] = {
-                "progress": self._progress(m),
-                "final": final,
-                "died": died,
-            }
-            sigs = self._files(m, bundle, found[m.name], new[m.name], final) if sync else {}
+            bundle: dict[str, Any] = {"progress": self._progress(m), "final": final, "died": died}
+            sigs.append(self._files(m, bundle, found[m.name], new[m.name], final) if sync else {})
             if sync and i == 0 and len(log) > self.log_sent:
                 bundle["log"] = log[self.log_sent :]
                 bundle["log_name"] = self.name
-                sent_log = len(bundle["log"])
-            send = self.hub.push.remote
-            if not self._call(lambda b=bundle, n=m.name, f=send: f(n, self.id, b), PUSH_TIMEOUT_S):
-                self._kill_child()
-                raise RuntimeError(f"attempt {self.id} of {m.name} was superseded")
-            if sync:
-                m.sent.update(sigs)
-                keys = self._ckpt_keys(found[m.name])
-                m.sent_checkpoints.update(Path(k).name for k in sigs if k in keys)
+            bundles.append(bundle)
+        if sync and len(self.members) > 1:
+            # A population's new checkpoints and rows reach every member's folder before
+            # any member's old checkpoints go or its run.json changes: then the driver
+            # holds at every moment a step all members have, and statuses that agree.
+            later = []
+            for bundle in bundles:
+                files = bundle["files"]
+                status = {layout.STATUS: files.pop(layout.STATUS)} if layout.STATUS in files else {}
+                later.append({"files": status, "kept": bundle.pop("kept", None)})
+            bundles += later
+        for i, bundle in enumerate(bundles):
+            name = self.members[i % len(self.members)].name
+            self._push(name, bundle)
+        for m, sent in zip(self.members, sigs, strict=True):
+            m.sent.update(sent)
+            keys = self._ckpt_keys(found[m.name])
+            m.sent_checkpoints.update(Path(k).name for k in sent if k in keys)
         self.last_beat = now
         if sync:
             self.last_sync = now
-            self.log_sent += sent_log
+            self.log_sent += len(bundles[0].get("log", b""))
+
+    def _push(self, name: str, bundle: dict[str, Any]) -> None:
+        send = self.hub.push.remote
+        if not self._call(lambda: send(name, self.id, bundle), PUSH_TIMEOUT_S):
+            self._kill_child()
+            raise RuntimeError(f"attempt {self.id} of {name} was superseded")
 
     def _files(
         self,
@@ -632,7 +643,7 @@ def run(args: argparse.Namespace) -> int:
             )
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
-    jobs = planning.populations(todo, args)
+    jobs = planning.populations(todo, args, local=False)
     head = planning.plan_line(runs, out)
     per_run = f"each task {opts['threads']} CPU(s) × {opts['threads']} thread(s)"
     if any(_gpus(p) for p in todo):
@@ -864,7 +875,8 @@ class Sweep:
                     steps = ", ".join(f"{a['from_step']:,}" for a in st.attempts[1:])
                     suffix += f", retried {retries}× (resumed from step {steps})"
                     self.tally.notes.append(self._retry_note(st))
-            self.tally.ended(st.p, ok, elapsed, why, exit_text, suffix)
+            log = layout.sweep_log(self.out, st.log or st.name)
+            self.tally.ended(st.p, ok, elapsed, why, exit_text, suffix, log=log)
 
     @staticmethod
     def _retry_note(st: RunState) -> str:
@@ -910,7 +922,8 @@ class Sweep:
             print(line, flush=True)
         if waiting or self.pending:
             print(
-                f"  {waiting + len(self.pending)} run(s) waiting for a free node",
+                f"  {waiting + sum(len(job) for job in self.pending)} run(s) waiting for a "
+                "free node",
                 flush=True,
             )
 
@@ -961,9 +974,11 @@ class Sweep:
     def _cancel(self, force: bool) -> None:
         # Not recursive: that would also cancel the task's own calls to the hub, the one
         # sending its last checkpoint included.
-        for st in self.running.values():
+        # One cancel per task: a population's members share theirs, and a second cancel
+        # would interrupt the training's own checkpoint on the way out.
+        for ref in {id(st.ref): st.ref for st in self.running.values()}.values():
             with contextlib.suppress(Exception):
-                ray.cancel(st.ref, force=force, recursive=False)
+                ray.cancel(ref, force=force, recursive=False)
 
     def _interrupted(self) -> int:
         print(

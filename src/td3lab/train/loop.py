@@ -279,6 +279,9 @@ class Trainer:
         self.tb: TensorBoard | None = None
         self.last_checkpoint: int | None = None  # step of the latest checkpoint on disk
         self.notes: list[str] = []  # one line each, for the user: what resume fell back from
+        # The member folders' names when this run trains in a population (run.json says
+        # so: a population resumes only with exactly the runs it trained with).
+        self.population: list[str] | None = None
         # What resuming leaves to change in the folder: damaged and later checkpoints.
         self._settle: tuple[list[tuple[Path, str]], list[Path]] = ([], [])
 
@@ -548,6 +551,7 @@ class Trainer:
                 "best_eval_return": best[0] if best else None,
                 "best_eval_step": best[1] if best else None,
                 "resumed_from_step": self.resumed_from,
+                "population": self.population,
             },
         )
 
@@ -700,6 +704,8 @@ class Trainer:
         else:
             if found:
                 raise UsageError(f"{damaged[0][1]}, and no earlier checkpoint is intact")
+            if until:  # a population's step that this run does not have
+                raise UsageError(f"{run} has no checkpoint at or before step {until:,}")
             trainer.resumed_from = 0  # killed before its first checkpoint: start over
         rows = trainer.counters.csv_rows
         for name in layout.LOGS:

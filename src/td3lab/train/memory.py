@@ -49,8 +49,12 @@ class Need:
         return self.buffer + copy + (self.networks + self.batch if on_host else 0) + MARGIN
 
     def times(self, agents: int) -> Need:
-        """What a population of `agents` such runs needs."""
-        return Need(self.buffer * agents, self.networks * agents, self.batch * agents, self.buffer)
+        """What a population of `agents` such runs needs: K buffers, the stacked networks
+        and each agent's own copy of them."""
+        if agents == 1:
+            return self
+        networks = 2 * self.networks * agents
+        return Need(self.buffer * agents, networks, self.batch * agents, self.buffer)
 
     def device(self) -> int:
         """Bytes on an accelerator, when the run trains on one."""

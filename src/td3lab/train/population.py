@@ -29,7 +29,7 @@ from td3lab.algo.td3 import Batch
 from td3lab.config import Config, from_dict
 from td3lab.errors import RunFailed, UsageError
 from td3lab.runfolder import layout
-from td3lab.train.envs import make_env
+from td3lab.train.envs import env_id_from_file, make_env
 from td3lab.train.evaluation import evaluate_population
 from td3lab.train.loop import Interrupted, Trainer, catch_signals
 from td3lab.train.memory import check_fits
@@ -43,6 +43,9 @@ class Population:
         if len(steps) != 1:
             raise ValueError(f"a population's members must be at one step, not {sorted(steps)}")
         self.members = members
+        names = population_names([m.out for m in members])
+        for m in members:
+            m.population = names
         self.cfg = members[0].cfg
         self.agent = PopulationAgent([m.agent for m in members])
         self.progress = progress
@@ -53,22 +56,17 @@ class Population:
         return self.members[0].step
 
     @classmethod
-    def new(cls, configs: list[Config], outs: list[Path], progress: bool = True) -> Population:
-        """A population of new runs, one folder each."""
-        check_population_fits(configs)
-        members = [
-            Trainer(cfg, out, progress=False) for cfg, out in zip(configs, outs, strict=True)
-        ]
-        return cls(members, progress)
-
-    @classmethod
     def resume(
         cls, runs: list[Path], progress: bool = True, env_id: str | None = None
     ) -> Population:
         """The population of these run folders, each from the latest checkpoint that all of
         them have (a kill between two members' checkpoints leaves one member ahead). Every
-        folder is checked before any is changed."""
-        configs = [from_dict(layout.read_config(Path(run))) for run in runs]
+        folder is checked before any is changed, and runs that did not train together in
+        exactly this population are refused: rolling one back would lose its work."""
+        runs = [Path(r) for r in runs]
+        configs = [from_dict(layout.read_config(run)) for run in runs]
+        for run, cfg in zip(runs, configs, strict=True):  # before any environment is made
+            env_id_from_file(cfg.env_id, run / layout.CONFIG, env_id)
         if not can_share(configs):
             raise UsageError(
                 "these runs cannot train as one population: their configs differ in more "
@@ -78,15 +76,21 @@ class Population:
         steps = [
             {layout.checkpoint_step(p.name) for p in layout.list_checkpoints(run)} for run in runs
         ]
-        _check_together(runs, steps, configs)
-        common = set.intersection(*steps) if all(steps) else set()
-        until = max(common) if common else 0
-        while True:
-            members = [Trainer.open_run(run, False, env_id, until=until) for run in runs]
-            at = {m.step for m in members}
-            if len(at) == 1:
-                break
-            until = min(at)  # a damaged checkpoint sent one member further back
+        until = _common_step(runs, steps, configs)
+        members: list[Trainer] = []
+        try:
+            while True:
+                members = [Trainer.open_run(run, False, env_id, until=until) for run in runs]
+                at = {m.step for m in members}
+                if len(at) == 1:
+                    break
+                until = min(at)  # a damaged checkpoint sent one member further back
+                for m in members:
+                    m._close_logs()  # their locks, before the folders are opened again
+        except BaseException:
+            for m in members:
+                m._close_logs()
+            raise
         for m in members:
             m.settle()
         return cls(members, progress)
@@ -216,25 +220,38 @@ class Population:
         return max(m.wall_time() for m in self.members)
 
 
-def _check_together(runs: list[Path], steps: list[set[int]], configs: list[Config]) -> None:
-    """Refuse runs that did not train together: one finished and another not, or latest
-    checkpoints further apart than the one checkpoint a kill between two members'
-    writes leaves. Rolling such a run back to the others' step would lose its work."""
-    latest = [max(s, default=0) for s in steps]
-    every = configs[0].checkpoint_every
-    if max(latest) - min(latest) > every:
-        ahead, behind = latest.index(max(latest)), latest.index(min(latest))
-        raise UsageError(
-            f"{runs[ahead]} is at step {latest[ahead]:,} and {runs[behind]} at "
-            f"{latest[behind]:,}: only runs at one step (or one checkpoint apart, after a "
-            "kill) resume as one population; resume them one by one"
-        )
-    finished = [
-        layout.read_status(r).finished(c.total_steps) for r, c in zip(runs, configs, strict=True)
-    ]
-    if any(finished) and not all(finished):
+def population_names(runs: list[Path]) -> list[str]:
+    """What a member's run.json records of its population: the members' folder names."""
+    return [Path(r).name for r in runs]
+
+
+def _common_step(runs: list[Path], steps: list[set[int]], configs: list[Config]) -> int:
+    """The step the members resume from: the latest checkpoint every one of them has (0
+    when one has none yet). Refused, with nothing changed, when they did not train
+    together as exactly this population (their run.json says which), or when the step
+    that the latest of them needs is gone from another."""
+    names = population_names(runs)
+    for run, have in zip(runs, steps, strict=True):
+        status = layout.read_status(run)
+        started = bool(have) or status.values is not None
+        if started and status.get("population") != names:
+            raise UsageError(
+                f"{run} did not train in a population of exactly these runs "
+                f"({', '.join(names)}); resume them one by one"
+            )
+    total = configs[0].total_steps
+    finished = [layout.read_status(r).finished(total) for r in runs]
+    if any(finished) and not all(max(s, default=0) == total for s in steps):
         done = runs[finished.index(True)]
         raise UsageError(f"{done} has finished and the others have not; resume them one by one")
+    common = set.intersection(*steps)
+    if common:
+        return max(common)
+    if all(steps):  # each has checkpoints, none in common: not a kill between two writes
+        raise UsageError(
+            f"{', '.join(map(str, runs))} have no checkpoint step in common; resume them one by one"
+        )
+    return 0
 
 
 def check_population_fits(configs: list[Config]) -> None:
