@@ -410,3 +410,46 @@ def test_a_config_naming_a_module_needs_the_users_env(tmp_path, capsys):
     assert "--env" in line
     assert main(["train", "--resume", folders[0], folders[0] + "/."]) == 2
     assert "twice" in capsys.readouterr().err
+
+
+def test_the_report_summarises_each_member_and_the_job(reference, tmp_path):
+    """`td3lab report` of a population's compare: summary.csv has a row per member with
+    what its own files say, summary.json the compare command, the commit, the machine,
+    and the job's wall time with the population counted once."""
+    import csv
+    import json
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    out = tmp_path / "report"
+    assert main(["report", str(reference), "--out", str(out), "--bootstrap", "100"]) == 0
+    with open(out / "summary.csv", newline="") as f:
+        rows = {r["folder"]: r for r in csv.DictReader(f)}
+    assert sorted(rows) == MEMBER_NAMES
+    walls = []
+    for name in MEMBER_NAMES:
+        r, evals = rows[name], rows_of(reference / name, "evals")
+        assert float(r["final_eval_return"]) == pytest.approx(float(evals[-1]["return_mean"]))
+        best = max(evals, key=lambda e: float(e["return_mean"]))
+        assert float(r["best_eval_return"]) == pytest.approx(float(best["return_mean"]))
+        assert int(r["best_eval_step"]) == int(best["step"])
+        returns = [float(e["return"]) for e in rows_of(reference / name, "episodes")]
+        assert float(r["train_return_last_100"]) == pytest.approx(np.mean(returns[-100:]))
+        assert r["population"] == "3" and r["steps_done"] == "1500"
+        assert r["first_step_at_threshold"] == "" and r["threshold"] == ""  # no threshold
+        status = layout.read_status(reference / name)
+        assert r["td3lab_commit"] == (status.get("td3lab_commit") or "")
+        assert int(r["cpu_cores"]) >= 1
+        walls.append(float(r["wall_time_s"]))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["total_wall_time_s"] == pytest.approx(walls[0])  # one process for all 3
+    assert len(summary["commands"]) == 1
+    assert " td3lab compare --algos td3 --seeds 0-2 " in summary["commands"][0]
+
+
+def rows_of(run, name):
+    import csv
+
+    with open(run / f"{name}.csv", newline="") as f:
+        return list(csv.DictReader(f))

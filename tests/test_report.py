@@ -407,3 +407,49 @@ def test_max_drop_and_rise() -> None:
     # From the low 0 (index 2, the last before the climb) to the peak 10: 10% = 1, 90% = 9.
     assert (r.start, r.end, r.low, r.high, r.slope) == (3, 11, 0.0, 10.0, pytest.approx(1.0))
     assert stats.rise(np.array([5.0, 4, 3])) is None
+
+
+def test_collapses_count_falls_below_the_running_peak_until_it_is_regained() -> None:
+    from td3lab.report.summary import collapses
+
+    assert collapses(np.array([0, 10, -60, -50, 10, -55, 20]), 60) == 2
+    assert collapses(np.array([0, 10, -40, -49, 30]), 60) == 0
+    assert collapses(np.array([0, -30, -70, -100, -20]), 60) == 1  # one fall, however deep
+    assert collapses(np.array([]), 60) == 0
+
+
+def test_summary_rows_follow_from_the_known_curves(synthetic: Path, tmp_path: Path) -> None:
+    """summary.csv: one row per run, each value what its CSVs give (the ramps of td3-3c
+    reach 300 and never fall; ddpg's 60-point fall is one collapse at S = 300)."""
+    from td3lab.report.summary import COLUMNS
+
+    out = tmp_path / "report"
+    result = build_report([synthetic], out, reps=200)
+    assert [p.name for p in result.summary] == ["summary.csv", "summary.json"]
+    with open(out / "summary.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames) == COLUMNS
+        rows = {(r["algo"], int(r["seed"])): r for r in reader}
+    assert len(rows) == 5
+    n_evals = N_EPISODES * EP_LEN // EVAL_EVERY
+    for seed, c in OFFSETS.items():
+        r = rows[("td3-3c", seed)]
+        evals = alternating(300.0 + c, 20.0, n_evals)
+        assert float(r["final_eval_return"]) == pytest.approx(evals[-1])
+        assert float(r["best_eval_return"]) == pytest.approx(evals.max())
+        assert int(r["best_eval_step"]) == EVAL_EVERY  # the first of the maxima
+        assert float(r["train_return_last_100"]) == pytest.approx(ramp(c)[-100:].mean())
+        first = int(r["first_step_at_threshold"])
+        # the first full 100-episode window whose mean reaches 300
+        means = np.convolve(ramp(c), np.ones(100) / 100, "valid")
+        assert first == EP_LEN * (int(np.argmax(means >= 300)) + 100)
+        assert r["collapses"] == "0" and r["status"] == "finished"
+        assert r["threshold"] == "300.0" and r["population"] == "1"
+    for seed in (0, 1):
+        r = rows[("ddpg", seed)]
+        assert r["first_step_at_threshold"] == "" and r["collapses"] == "1"
+        assert float(r["largest_drop"]) == pytest.approx(60.0)
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["runs"]) == 5
+    walls = [float(r["wall_time_s"]) for r in rows.values()]
+    assert summary["total_wall_time_s"] == pytest.approx(sum(walls))

@@ -418,6 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # what compare records
         if args.command is None:  # bare `td3lab`: what it can do
             parser.print_help()
             return 0

@@ -75,7 +75,8 @@ def _main(args: argparse.Namespace) -> int:
         print(f"td3lab report: warning: {warning}", file=sys.stderr)
     print(
         f"td3lab report: {result.n_runs} run(s) in {result.n_groups} group(s); "
-        f"wrote {result.markdown} and {result.html.name} ({len(result.images)} figures)"
+        f"wrote {result.markdown} and {result.html.name} ({len(result.images)} figures), "
+        f"{' and '.join(p.name for p in result.summary)}"
     )
     if result.unfinished:
         print(f"td3lab report: {len(result.unfinished)} run(s) unfinished:")

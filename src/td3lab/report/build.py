@@ -31,6 +31,7 @@ from td3lab.report.metrics import (
 )
 from td3lab.report.runs import Run, find_runs, group_runs, load_run
 from td3lab.report.stats import probability_of_improvement_ci
+from td3lab.report.summary import write_summary
 from td3lab.runfolder.files import atomic_write_bytes, atomic_write_text
 from td3lab.text import duration
 
@@ -44,6 +45,7 @@ class ReportResult:
     n_groups: int
     unfinished: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    summary: list[Path] = field(default_factory=list)  # summary.csv and summary.json
 
 
 # ---------------------------------------------------------------------------- formatting
@@ -177,10 +179,13 @@ def build_report(
     for name, data in images.items():
         atomic_write_bytes(out / name, data)
         written.append(out / name)
+    summary = write_summary(out, a.metrics, root, a.thresholds)
     md, page = out / "report.md", out / "report.html"
     atomic_write_text(md, doc.markdown())
     atomic_write_text(page, doc.html(images))
-    return ReportResult(md, page, written, len(a.runs), len(a.metrics), unfinished, a.warnings)
+    return ReportResult(
+        md, page, written, len(a.runs), len(a.metrics), unfinished, a.warnings, summary
+    )
 
 
 def _rel(path: Path, root: Path) -> str:

@@ -13,7 +13,13 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from td3lab.report import stats
-from td3lab.report.metrics import MIN_SEEDS_FOR_CI, PAPER_FIGURE, GroupMetrics
+from td3lab.report.metrics import (
+    MIN_SEEDS_FOR_CI,
+    PAPER_ENV,
+    PAPER_FIGURE,
+    PAPER_TABLE2,
+    GroupMetrics,
+)
 
 DPI = 100
 
@@ -166,13 +172,18 @@ def comparison_figure(
             if ys.shape[0] < len(evals):  # the seeds' evaluations share no step or time span
                 shown = f"{ys.shape[0]} of {len(evals)} seeds: no common span"
             _band(ax, x, ys, color, f"{gm.group.label} ({shown})", reps)
+            paper = PAPER_TABLE2.get(gm.group.label) if gm.group.env_id == PAPER_ENV else None
+            if paper is not None:  # where the paper's Table 2 puts this preset
+                ax.axhline(paper[0], color=color, ls=":", lw=1.2,
+                           label=f"paper's Table 2, {gm.group.label}: {paper[0]:g}")  # fmt: skip
     _threshold(ax, threshold)
+    band = "line: mean over seeds; band: 95% bootstrap CI of the mean (3+ seeds)"
     if against == "steps":
         ax.set_xlabel("environment steps")
-        ax.set_title("Evaluation return against environment steps (mean over seeds)")
+        ax.set_title(f"Evaluation return against environment steps\n({band})", fontsize=11)
     else:
         ax.set_xlabel("wall-clock time (s)")
-        ax.set_title("Evaluation return against wall-clock time (mean over seeds)")
+        ax.set_title(f"Evaluation return against wall-clock time\n({band})", fontsize=11)
     ax.set_ylabel("mean evaluation return")
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:

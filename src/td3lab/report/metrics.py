@@ -165,6 +165,7 @@ class GroupMetrics:
     eval_std_late: Summary
     max_drop: Summary
     stability: str
+    scale: float  # the reward scale S that stability is measured against
     wall_time: Summary
     steps_per_s: Summary
     updates_per_s: Summary
@@ -237,6 +238,7 @@ def group_metrics(group: Group, window: int, threshold: float | None, scale: flo
         eval_std_late=eval_std_late,
         max_drop=max_drop,
         stability=stability_word(eval_std_late.mean, max_drop.mean, scale),
+        scale=scale,
         wall_time=Summary.of([m.wall_time for m in ms]),
         steps_per_s=Summary.of([m.steps_per_s for m in ms]),
         updates_per_s=Summary.of([m.updates_per_s for m in ms]),

@@ -10,13 +10,15 @@ from __future__ import annotations
 import fcntl
 import json
 import re
+import shlex
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 from td3lab.errors import UsageError
-from td3lab.runfolder.files import last_row, write_json
+from td3lab.runfolder.files import atomic_write_text, last_row, write_json
 from td3lab.text import number
 
 CONFIG = "config.json"
@@ -45,6 +47,7 @@ STATUSES = ("running", "finished", "interrupted", "failed")
 # What compare keeps beside the run folders under --out.
 SWEEP_LOGS = "logs"
 SWEEP_LOCK = "compare.lock"
+COMMANDS = "commands.txt"  # every compare command started on --out, one line each
 
 
 def log_path(run: Path, name: str) -> Path:
@@ -238,6 +241,18 @@ def shared_marker(token: str) -> str:
 def shared_markers(out: Path) -> Iterator[Path]:
     """Markers that an earlier compare, killed before its end, left behind."""
     return sweep_logs(out).glob(".ray-shared-*")
+
+
+def record_command(out: Path, argv: list[str]) -> None:
+    """Append `DATE TIME td3lab compare ...` to --out's command list (the report's
+    summary.json quotes it), atomically: the old lines and the new, written and renamed."""
+    path = sweep_logs(out) / COMMANDS
+    try:
+        old = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        old = ""
+    line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} td3lab {shlex.join(argv)}\n"
+    atomic_write_text(path, old + line)
 
 
 def lock_sweep(out: Path) -> IO[str]:

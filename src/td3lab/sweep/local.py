@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     logs = layout.sweep_logs(out)
     logs.mkdir(parents=True, exist_ok=True)
     lock = layout.lock_sweep(out)  # held until this process exits
+    layout.record_command(out, getattr(args, "argv", ["compare"]))
     if todo:
         shown = f"progress every {every:g} s" if every else "no progress lines"
         print(f"  each run's log: {logs}/RUN.log; {shown}", flush=True)

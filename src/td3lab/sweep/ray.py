@@ -685,6 +685,7 @@ def run(args: argparse.Namespace) -> int:
             )
         layout.sweep_logs(out).mkdir(parents=True, exist_ok=True)
         lock = layout.lock_sweep(out)
+        layout.record_command(out, getattr(args, "argv", ["compare"]))
         try:
             return Sweep(args, runs, jobs, out, opts).run()
         finally:

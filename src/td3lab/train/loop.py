@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
+import os
 import platform
 import random
 import signal
+import subprocess
 import time
 import warnings
 from collections.abc import Callable
@@ -548,6 +551,8 @@ class Trainer:
                 "compile_seconds": round(agent.compile_seconds, 3),
                 "torch_version": torch.__version__,
                 "td3lab_version": td3lab.__version__,
+                "td3lab_commit": source_commit(),
+                "cpu_cores": _cpu_cores(),
                 "best_eval_return": best[0] if best else None,
                 "best_eval_step": best[1] if best else None,
                 "resumed_from_step": self.resumed_from,
@@ -771,4 +776,38 @@ def expected_counts(cfg: Config, step: int) -> dict[str, int]:
 def _device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
     return platform.processor() or platform.machine()
+
+
+def _cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@functools.cache
+def source_commit() -> str | None:
+    """The git commit of the td3lab source that runs, `+dirty` when it has uncommitted
+    changes; None outside a git checkout (an installed wheel)."""
+    here = Path(td3lab.__file__).resolve().parent
+    try:
+
+        def git(*args: str) -> str:
+            return subprocess.run(
+                ["git", "-C", str(here), *args],
+                capture_output=True, text=True, timeout=10, check=True,
+            ).stdout.strip()  # fmt: skip
+
+        commit = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{commit}+dirty" if dirty else commit

@@ -1,0 +1,165 @@
+"""The report's machine-readable summary: `summary.csv`, one row per run, and
+`summary.json`, the same rows with where they came from (td3lab version and commit, torch,
+machine, the commands that trained them, total wall time). docs/report.md defines each
+column."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from datetime import date
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from td3lab.report.metrics import GroupMetrics, RunMetrics
+from td3lab.runfolder import layout
+from td3lab.runfolder.files import atomic_write_text
+
+# A collapse: the smoothed training curve falls this fraction of the reward scale S below
+# its running peak (the "High" stability word's bound on the largest drop).
+COLLAPSE_FRACTION = 0.2
+
+COLUMNS = (
+    "group", "algo", "env_id", "seed", "folder", "status", "steps_done", "total_steps",
+    "final_eval_return", "final_eval_step", "best_eval_return", "best_eval_step",
+    "train_return_last_100", "train_episodes", "threshold", "first_step_at_threshold",
+    "collapses", "largest_drop", "wall_time_s", "steps_per_s", "updates_per_s", "device",
+    "device_name", "cpu_cores", "precision", "compiled", "population", "torch_version",
+    "td3lab_version", "td3lab_commit",
+)  # fmt: skip
+
+
+def run_row(gm: GroupMetrics, m: RunMetrics, root: Path, threshold: float | None) -> dict:
+    run, status, ev = m.run, m.run.status, m.run.evals
+    best = int(np.argmax(ev["return_mean"])) if ev["return_mean"].size else None
+    scale = gm.scale
+    population = status.get("population")
+    return {
+        "group": gm.group.label,
+        "algo": run.algo,
+        "env_id": run.env_id,
+        "seed": run.seed,
+        "folder": _rel(run.path, root),
+        "status": run.state,
+        "steps_done": run.steps_done,
+        "total_steps": run.total_steps,
+        "final_eval_return": _f(ev["return_mean"][-1]) if ev["return_mean"].size else None,
+        "final_eval_step": int(ev["step"][-1]) if ev["step"].size else None,
+        "best_eval_return": _f(ev["return_mean"][best]) if best is not None else None,
+        "best_eval_step": int(ev["step"][best]) if best is not None else None,
+        "train_return_last_100": _f(m.train_last),
+        "train_episodes": int(run.episodes["return"].size),
+        "threshold": threshold,
+        "first_step_at_threshold": int(m.reach_step) if m.reach_step is not None else None,
+        "collapses": collapses(m.smoothed, COLLAPSE_FRACTION * scale)
+        if math.isfinite(scale)
+        else None,
+        "largest_drop": _f(m.max_drop),
+        "wall_time_s": _f(m.wall_time),
+        "steps_per_s": _f(m.steps_per_s),
+        "updates_per_s": _f(m.updates_per_s),
+        "device": status.get("device"),
+        "device_name": status.get("device_name"),
+        "cpu_cores": status.get("cpu_cores"),
+        "precision": status.get("precision"),
+        "compiled": status.get("compiled"),
+        "population": len(population) if isinstance(population, list) else 1,
+        "torch_version": status.get("torch_version"),
+        "td3lab_version": status.get("td3lab_version"),
+        "td3lab_commit": status.get("td3lab_commit"),
+    }
+
+
+def collapses(curve: np.ndarray, depth: float) -> int:
+    """How many times `curve` falls at least `depth` below its running peak: a collapse
+    ends when the curve climbs back to the peak it fell from, and only then may another
+    begin."""
+    count, peak, down = 0, -math.inf, False
+    for x in np.asarray(curve, dtype=float):
+        if not math.isfinite(x):
+            continue
+        if x >= peak:
+            peak, down = x, False
+        elif not down and peak - x >= depth:
+            count, down = count + 1, True
+    return count
+
+
+def write_summary(
+    out: Path, metrics: list[GroupMetrics], root: Path, thresholds: dict[str, Any]
+) -> list[Path]:
+    """summary.csv and summary.json into `out`, each atomically; their paths."""
+    rows = [
+        run_row(gm, m, root, thresholds.get(gm.group.env_id)) for gm in metrics for m in gm.runs
+    ]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if v is None else v for k, v in row.items()})
+    csv_path, json_path = out / "summary.csv", out / "summary.json"
+    atomic_write_text(csv_path, buf.getvalue())
+    document = {
+        "generated": date.today().isoformat(),
+        "runs": rows,
+        "commands": commands(root),
+        "machines": sorted({json.dumps(_machine(r), sort_keys=True) for r in rows}, key=str),
+        "total_wall_time_s": total_wall_time(metrics),
+        "torch_versions": _distinct(rows, "torch_version"),
+        "td3lab_commits": _distinct(rows, "td3lab_commit"),
+    }
+    document["machines"] = [json.loads(m) for m in document["machines"]]
+    atomic_write_text(json_path, json.dumps(document, indent=2, allow_nan=False) + "\n")
+    return [csv_path, json_path]
+
+
+def total_wall_time(metrics: list[GroupMetrics]) -> float | None:
+    """The runs' wall time, a population's once (its members trained in one process)."""
+    seen: set[tuple[str, ...]] = set()
+    total = 0.0
+    for gm in metrics:
+        for m in gm.runs:
+            population = m.run.status.get("population")
+            key = (
+                (str(m.run.path.parent), *population)
+                if isinstance(population, list)
+                else (str(m.run.path),)
+            )
+            if key in seen or not math.isfinite(m.wall_time):
+                continue
+            seen.add(key)
+            total += m.wall_time
+    return total if seen else None
+
+
+def commands(root: Path) -> list[str]:
+    """The `td3lab compare` commands that wrote into `root`, as its sweep log keeps them."""
+    path = layout.sweep_logs(root) / layout.COMMANDS
+    try:
+        return [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return []
+
+
+def _distinct(rows: list[dict[str, Any]], key: str) -> list[Any]:
+    return sorted({r[key] for r in rows if r[key] is not None}, key=str)
+
+
+def _machine(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: row[k] for k in ("device", "device_name", "cpu_cores")}
+
+
+def _f(x: Any) -> float | None:
+    x = float(x)
+    return round(x, 6) if math.isfinite(x) else None
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(root.resolve())) or "."
+    except ValueError:
+        return str(path)
