@@ -80,6 +80,8 @@ def speed(a: argparse.Namespace) -> dict[str, Any]:
     starts, steps, window = (300, 400, 100) if a.quick else (2_000, 3_000, 250)
     sets = [f"learning_starts={starts}", "eval_episodes=0", "checkpoint_every=0",
             f"log_every={window}", "buffer_size=100000"]  # fmt: skip
+    if a.quick:  # the code paths, not the speed: no compile time
+        sets.append("compile=false")
     sizes = [1, 3] if a.quick else [1, 3, 5, 10]
     out: dict[str, Any] = {"settings": {"learning_starts": starts, "learning_steps": steps,
                                         "window_updates": window, "threads": a.threads,
@@ -141,6 +143,8 @@ def worker_rss(a: argparse.Namespace) -> None:
     torch.set_num_threads(a.threads)
     steps = 300 if a.quick else 1000
     sets = ["learning_starts=0", "eval_episodes=1", f"eval_every={steps}", "log_every=100"]
+    if a.quick:  # the code path: small buffers, no compile time
+        sets += ["buffer_size=20000", "compile=false"]
     with tempfile.TemporaryDirectory(prefix="td3lab-pop-rss-") as tmp:
         folders = new_folders(Path(tmp), a.k, sets, "BipedalWalker-v3", steps)
         pop = Population.resume(folders, progress=False)
