@@ -483,10 +483,13 @@ def test_a_population_is_one_task_and_gives_the_local_backends_runs(
     back member by member; a training process killed after a checkpoint reached --out is
     retried from there. The CSVs are the local backend's populations'."""
     out, local = tmp_path / "ray", tmp_path / "local"
-    r = subprocess.run(
-        compare_cmd(local, "--workers", "1", population=True),
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+
+    def cmd(folder: Path, *extra: str) -> list[str]:
+        argv = compare_cmd(folder, *extra, population=True)
+        argv[argv.index("4000")] = "2000"  # a checkpoint every 500: four before the end
+        return argv
+
+    r = subprocess.run(cmd(local, "--workers", "1"), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     killed: list[int] = []
 
@@ -503,8 +506,7 @@ def test_a_population_is_one_task_and_gives_the_local_backends_runs(
     thread.start()
     try:
         r = subprocess.run(
-            compare_cmd(out, "--backend", "ray", "--address", cluster.address, "--transfer",
-                        "stream", population=True),
+            cmd(out, "--backend", "ray", "--address", cluster.address, "--transfer", "stream"),
             capture_output=True, text=True, timeout=400, env=cluster.env,
         )  # fmt: skip
     finally:
