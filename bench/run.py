@@ -67,6 +67,14 @@ def all_modes() -> list[tuple[str, bool]]:
     return [(p, c) for p in PRECISIONS if p != "auto" for c in (False, True)]
 
 
+def native_bf16(device: str) -> bool:
+    import torch
+
+    from td3lab.algo.fast import native_bf16 as native
+
+    return native(torch.device(device))
+
+
 def default_mode(device: str = "cpu") -> tuple[str, bool]:
     """The default config's mode on this machine (precision `auto` resolved)."""
     import torch
@@ -717,6 +725,11 @@ def main() -> int:
         },
     }
     modes = all_modes()
+    if quick and not native_bf16(a.device):
+        # The code paths on this CPU's own arithmetic: emulated bf16 compiles for a minute
+        # to measure nothing (tests/test_speed_modes.py checks its arithmetic).
+        result["modes_skipped"] = [mode_name(*m) for m in modes if m[0] == "bf16"]
+        modes = [m for m in modes if m[0] != "bf16"]
     result["modes"] = [mode_name(*m) for m in modes]
     result["default_mode"] = mode_name(*default_mode(a.device))
 

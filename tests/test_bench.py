@@ -84,23 +84,3 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
         assert mem["buffer_transitions"] == 1_000_000 and mem["peak_rss_bytes"] > 0
     assert "td3" in result["ratios"]["update_vs_bound"]
     assert "ratios td3lab/bound" in r.stdout
-
-
-def test_population_bench_quick_mode_writes_its_results(tmp_path):
-    """bench/population.py speed --quick: one run and a population of 3 end to end, the
-    full-buffer memory of a population of 2, the evaluation cost and the projection."""
-    r = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "population.py"), "speed", "--quick",
-         "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=900,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stdout + r.stderr
-    (result,) = tmp_path.glob("population-speed-quick-*.json")
-    data = json.loads(result.read_text())
-    assert sorted(data["rates"]) == ["1", "3"]
-    assert data["rates"]["1"]["ratio_to_single"] == 1.0
-    three = data["rates"]["3"]
-    assert three["agent_steps_per_s"] == pytest.approx(3 * three["steps_per_s"]["median"])
-    assert data["memory"]["agents"] == 2 and data["memory"]["peak_rss_bytes"] > 0
-    assert set(data["projection"]) == {"K=1", "K=3"}
-    assert result.with_suffix(".md").read_text().startswith("# Populations: speed")

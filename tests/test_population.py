@@ -236,18 +236,6 @@ def reference(tmp_path_factory):
     return out
 
 
-def test_the_same_population_twice_gives_identical_runs(reference, tmp_path):
-    from td3lab.cli import main
-    from td3lab.runfolder import layout
-
-    assert main(compare_argv(tmp_path)) == 0
-    assert_same_runs(reference, tmp_path, MEMBER_NAMES)
-    for name in MEMBER_NAMES:
-        status = layout.read_status(reference / name)
-        assert status.finished(1500) and status.get("seed") == int(name[-1])
-        assert len(rows(reference / name, "evals")) == 3
-
-
 def test_a_killed_population_resumes_exactly(reference, tmp_path):
     """SIGKILL at a random moment after the members' checkpoints at step 1000, with the
     later members' checkpoints removed (as if the kill came between two members' writes):
@@ -273,7 +261,12 @@ def test_a_killed_population_resumes_exactly(reference, tmp_path):
         for f in folders[1:]:
             (layout.checkpoint_dir(f) / wanted).unlink()
     assert main(compare_argv(tmp_path)) == 0
-    assert_same_runs(reference, tmp_path, MEMBER_NAMES)
+    assert_same_runs(reference, tmp_path, MEMBER_NAMES)  # another process, the same run
+    for seed, f in enumerate(folders):
+        status = layout.read_status(f)
+        assert status.finished(1500) and status.get("seed") == seed
+        assert status.get("population") == MEMBER_NAMES
+        assert len(rows(f, "evals")) == 3
     for f in folders:  # nothing left beside the kept checkpoints
         assert sorted(p.name for p in layout.checkpoint_dir(f).iterdir()) == [
             layout.checkpoint_name(1000),
