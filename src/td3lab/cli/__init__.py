@@ -102,7 +102,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from td3lab.config import resolve, warnings_for
     from td3lab.runfolder.layout import lock_run
-    from td3lab.train.loop import Interrupted, Trainer
+    from td3lab.train.loop import Trainer
 
     if args.threads is not None:
         if args.threads < 1:
@@ -164,24 +164,31 @@ def _train(args: argparse.Namespace) -> int:
             f"td3lab: training {cfg.algo} on {cfg.env_id} (seed {cfg.seed}) into {out}",
             file=sys.stderr,
         )
+    return _run(trainer, [trainer], "checkpoint saved", str(trainer.out))
+
+
+def _run(job: Any, trainers: list[Any], saved: str, resume: str) -> int:
+    """Train a run or a population; its exit status, and what to do next."""
+    from td3lab.train.loop import Interrupted
+
     try:
-        trainer.run()
+        job.run()
     except RunFailed as e:
         print(f"td3lab: error: {e}", file=sys.stderr)
         return 1
     except Interrupted as e:
         print(
-            f"td3lab: stopped at step {e.step}; checkpoint saved, resume with "
-            f"td3lab train --resume {trainer.out}",
+            f"td3lab: stopped at step {e.step}; {saved}, resume with "
+            f"td3lab train --resume {resume}",
             file=sys.stderr,
         )
         return 128 + e.signum
-    _summary(trainer)
+    for trainer in trainers:
+        _summary(trainer)
     return 0
 
 
 def _train_population(runs: list[Path], args: argparse.Namespace) -> int:
-    from td3lab.train.loop import Interrupted
     from td3lab.train.population import Population
 
     for run in runs:
@@ -199,21 +206,8 @@ def _train_population(runs: list[Path], args: argparse.Namespace) -> int:
         f"td3lab: training {len(runs)} runs as one population from step {population.step}: {names}",
         file=sys.stderr,
     )
-    try:
-        population.run()
-    except RunFailed as e:
-        print(f"td3lab: error: {e}", file=sys.stderr)
-        return 1
-    except Interrupted as e:
-        print(
-            f"td3lab: stopped at step {e.step}; checkpoints saved, resume with "
-            f"td3lab train --resume {' '.join(str(r) for r in runs)}",
-            file=sys.stderr,
-        )
-        return 128 + e.signum
-    for member in population.members:
-        _summary(member)
-    return 0
+    resume = " ".join(str(r) for r in runs)
+    return _run(population, population.members, "checkpoints saved", resume)
 
 
 def _summary(trainer: Any) -> None:
