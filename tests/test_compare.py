@@ -126,6 +126,15 @@ def test_every_pair_runs_once_then_is_skipped(
     assert "0 trained, 4 skipped" in printed
 
 
+def test_runs_train_seed_by_seed(fake: Path, tmp_path: Path) -> None:
+    """Every preset's seed 0 before any seed 1: a comparison stopped part-way still has
+    every preset to compare."""
+    assert run_compare(tmp_path / "cmp", "--workers", "1") == 0
+    order = [(c["argv"][c["argv"].index("--algo") + 1], c["argv"][c["argv"].index("--seed") + 1])
+             for c in calls(fake)]  # fmt: skip
+    assert order == [("ddpg", "0"), ("td3", "0"), ("ddpg", "1"), ("td3", "1")]
+
+
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "cmp"
     assert run_compare(out) == 0

@@ -174,6 +174,9 @@ def plan(args: argparse.Namespace) -> list[Planned]:
                     raise UsageError(f"two grid values give the same run folder name '{name}'")
                 names.add(name)
                 planned.append(Planned(algo, seed, combo, out / name, _json(cfg.to_dict())))
+    # Seed by seed (every preset's seed 0 first): a comparison stopped part-way can
+    # still compare every preset.
+    planned.sort(key=lambda p: seeds.index(p.seed))
     for p in planned:
         p.state = _folder_state(p)
     return planned
