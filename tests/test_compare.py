@@ -126,10 +126,15 @@ def test_every_pair_runs_once_then_is_skipped(
     assert "0 trained, 4 skipped" in printed
 
 
-def test_runs_train_seed_by_seed(fake: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("population", ["off", "auto"])
+def test_runs_train_seed_by_seed(
+    fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, population: str
+) -> None:
     """Every preset's seed 0 before any seed 1: a comparison stopped part-way still has
-    every preset to compare."""
-    assert run_compare(tmp_path / "cmp", "--workers", "1") == 0
+    every preset to compare (`auto` where populations do not pay, as on a CPU without
+    bfloat16 units)."""
+    monkeypatch.setattr(compare, "population_pays", lambda cfg: False)
+    assert run_compare(tmp_path / "cmp", "--workers", "1", population=population) == 0
     order = [(c["argv"][c["argv"].index("--algo") + 1], c["argv"][c["argv"].index("--seed") + 1])
              for c in calls(fake)]  # fmt: skip
     assert order == [("ddpg", "0"), ("td3", "0"), ("ddpg", "1"), ("td3", "1")]

@@ -286,7 +286,7 @@ def populations(
             end = start + size + (i < extra)
             jobs.append(fresh[start:end])
             start = end
-    return jobs
+    return sorted(jobs, key=lambda job: todo.index(job[0]))  # `plan`'s order
 
 
 def _started(group: list[Planned]) -> tuple[list[Planned], list[list[Planned]]]:
