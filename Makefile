@@ -34,8 +34,10 @@ train: $(STAMP)
 		--total-steps $(STEPS) --out $(OUT) --workers $(WORKERS) --population $(POPULATION)
 	$(BIN)/td3lab report $(OUT)
 
+# The tests use one thread each (tests/conftest.py), so one worker per core; a test file's
+# tests stay in one worker only where they share a module fixture (xdist_group).
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadgroup --durations=15
 
 # The speed benchmark (docs/speed.md): about 7-10 minutes, results in bench/results/.
 bench: $(STAMP)

@@ -10,6 +10,9 @@ from td3lab.algo.population import PopulationAgent
 from td3lab.algo.td3 import Batch
 from td3lab.config import resolve
 
+# One xdist worker runs this file: its tests share the module's `reference` population.
+pytestmark = pytest.mark.xdist_group("population")
+
 OBS, ACT, B = 6, 3, 32
 
 

@@ -28,6 +28,9 @@ import pytest
 
 from td3lab.cli import main
 
+# One xdist worker runs this file: its tests share the module's two-node `cluster`.
+pytestmark = pytest.mark.xdist_group("ray")
+
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ["ddpg__seed0", "ddpg__seed1", "td3__seed0", "td3__seed1"]
 # 2 presets × 2 seeds on Pendulum-v1, a few thousand steps each, small networks; a

@@ -9,6 +9,8 @@ the modules move. Wall-clock columns are dropped: they are the only ones that ma
 Rows are kept per machine kind (`machine()`: the CPU and its vector instructions, the torch
 version): float32 products round differently on AVX2, AVX-512 and AMX, so another kind of
 CPU trains a slightly different run, and the test skips where nothing was recorded.
+One PyTorch thread: batch norm's reductions round differently when split over two, and a
+second thread would wait on the test worker beside it (`make test` runs one per core).
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ def recorded(mode: str, name: str) -> Path:
 def train(name: str, mode: str, out: Path) -> None:
     argv = [
         sys.executable, "-m", "td3lab", "train", *RUNS[name], *COMMON, *MODES[mode],
-        "--threads", "2", "--no-progress", "--out", str(out),
+        "--threads", "1", "--no-progress", "--out", str(out),
     ]  # fmt: skip
     done = subprocess.run(argv, capture_output=True, text=True, timeout=900)
     if done.returncode != 0:
