@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -225,7 +226,8 @@ def test_report_files_and_rendered_table(synthetic: Path, tmp_path: Path) -> Non
     assert "380.0 ± 12.0" in md  # train return of td3-3c
     # The paper's values sit beside ours for its presets on its environment.
     reward, stability, _ = PAPER_TABLE2["td3-3c"]
-    row = next(line for line in md.splitlines() if line.startswith("| td3-3c | 3 |"))
+    table2 = section(md, "Table 2 in numbers")
+    row = next(line for line in table2.splitlines() if line.startswith("| td3-3c | 3 |"))
     assert f"| {reward:.0f} | {stability} |" in row
     assert "3/3" in md and "0/2" in md  # seeds reaching the threshold
     # rliable-style section: IQM of three seeds is their mean; td3-3c always beats ddpg,
@@ -235,6 +237,35 @@ def test_report_files_and_rendered_table(synthetic: Path, tmp_path: Path) -> Non
     assert "1.00 (2 seeds, too few for a CI)" in p_row
     for png in out.glob("*.png"):
         assert f"]({png.name})" in md
+
+
+def section(md: str, heading: str) -> str:
+    """The text of one `## heading` section of report.md."""
+    start = md.index(f"\n## {heading}\n")
+    end = md.find("\n## ", start + 1)
+    return md[start : None if end < 0 else end]
+
+
+def test_at_a_glance_ranks_groups_beside_the_paper(synthetic: Path, tmp_path: Path) -> None:
+    """The first section: each group's final score with its interval, best first, the
+    paper's value beside it, and the evaluation curves against steps."""
+    md = build_report([synthetic], tmp_path / "report", reps=500).markdown.read_text()
+    glance = section(md, "At a glance")
+    assert md.index("## At a glance") < md.index("## Runs")
+    rows = [line for line in glance.splitlines() if line.startswith("| td3-3c |")
+            or line.startswith("| ddpg |")]  # fmt: skip
+    assert [r.split("|")[1].strip() for r in rows] == ["td3-3c", "ddpg"]  # best first
+    cells = [c.strip() for c in rows[0].split("|")[1:-1]]
+    assert cells[:3] == ["td3-3c", "3", "150,000"]
+    # each seed's last 10 evaluations average 300 + c, c in {-12, 0, 12}
+    point, lo, hi = (float(v) for v in re.findall(r"-?\d+\.\d", cells[3]))
+    assert point == 300.0 and 288.0 <= lo < point < hi <= 312.0
+    assert cells[4] == "380.0 ± 12.0" and cells[5] == "3/3"
+    assert cells[6] == f"{PAPER_TABLE2['td3-3c'][0]:.0f}"
+    ddpg = [c.strip() for c in rows[1].split("|")[1:-1]]
+    assert ddpg[3] == "-50.0 (2 seeds, too few for a CI)" and ddpg[5] == "0/2"
+    assert "td3-3c 300.0 > ddpg -50.0" in glance
+    assert "](compare_steps.png)" in glance
 
 
 def test_grid_values_split_a_preset_into_groups(tmp_path: Path) -> None:

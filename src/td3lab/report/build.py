@@ -168,11 +168,14 @@ def build_report(
         for m in gm.runs
         if not m.run.finished
     ]
+    aggs = aggregates(a.metrics, reps)
+    used: set[str] = set()
     _intro(doc, a, window, reps, unfinished)
+    _at_a_glance(doc, images, used, a, aggs, reps)
     _runs_table(doc, a.metrics, root)
     _table2(doc, a.metrics, a.thresholds)
-    _aggregate(doc, a.metrics, a.envs, reps)
-    _figures(doc, images, a.metrics, a.envs, a.thresholds, window, reps)
+    _aggregate(doc, aggs, a.envs, reps)
+    _figures(doc, images, used, a.metrics, a.envs, a.thresholds, window, reps)
     _definitions(doc, window)
 
     written = []
@@ -220,6 +223,75 @@ def _intro(doc: Document, a: Analysis, window: int, reps: int, unfinished: list[
     if a.warnings:
         doc.para("**Warnings**")
         doc.bullets(a.warnings)
+
+
+def _env_suffix(env: str, envs: list[str]) -> str:
+    return "" if len(envs) == 1 else "_" + "".join(c if c.isalnum() else "_" for c in env)
+
+
+def _at_a_glance(
+    doc: Document, images: dict, used: set[str], a: Analysis, aggs: list[Aggregate], reps: int
+) -> None:
+    """What a reader comes for first: each group's final score with its interval, ranked,
+    beside the paper's value, and the evaluation curves."""
+    doc.heading(1, "At a glance")
+    for env in a.envs:
+        pairs = [(gm, ag) for gm, ag in zip(a.metrics, aggs, strict=True) if gm.group.env_id == env]
+        ranked = sorted(pairs, key=lambda p: -p[1].mean[0] if p[1].scores.size else math.inf)
+        t = a.thresholds[env]
+        paper = env == PAPER_ENV and any(gm.group.algo in PAPER_TABLE2 for gm, _ in pairs)
+        if len(a.envs) > 1:
+            doc.heading(2, env)
+        header = [
+            "group",
+            "seeds",
+            "steps",
+            f"eval return, last {EVAL_LAST}: mean [95% CI]",
+            f"train return, last {TRAIN_LAST}",
+        ]
+        header += [] if t is None else [f"seeds reaching {t:g}"]
+        header += ["paper's Table 2 reward"] if paper else []
+        rows = []
+        for gm, ag in ranked:
+            steps = sorted({m.run.steps_done for m in gm.runs})
+            reached = sum(m.reach_step is not None for m in gm.runs)
+            row = [
+                gm.group.label,
+                _seeds(gm),
+                f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}",
+                _ci(ag.mean, ag.scores.size),
+                _summary(gm.train_last, gm.n_seeds),
+            ]
+            row += [] if t is None else [f"{reached}/{gm.n_seeds}"]
+            if paper:
+                value = PAPER_TABLE2.get(gm.group.algo)
+                row.append("—" if value is None else _num(value[0], 0))
+            rows.append(row)
+        doc.table(header, rows)
+        scored = [(gm, ag) for gm, ag in ranked if ag.scores.size]
+        doc.para(
+            f"Rows are ranked by the mean over seeds of each run's last {EVAL_LAST} evaluations "
+            f"(deterministic policy): "
+            + " > ".join(f"{gm.group.label} {_num(ag.mean[0])}" for gm, ag in scored)
+            + ". Groups whose intervals overlap are not told apart by these seeds; the "
+            "probability of improvement below says how often one group's runs beat another's."
+            + (
+                " The paper's values are one run each, at the end of its own training "
+                "(1,000,000 steps in its Table 1); `td3` is not in the paper."
+                if paper
+                else ""
+            )
+        )
+        name = _unique(f"compare_steps{_env_suffix(env, a.envs)}.png", used)
+        env_metrics = [gm for gm, _ in pairs]
+        images[name] = figures.comparison_figure(env_metrics, t, reps, "steps")
+        doc.image(
+            name,
+            "Evaluation return against environment steps",
+            "Mean evaluation return against environment steps, with a 95% bootstrap band over "
+            "seeds (over the steps every seed of a group has reached)"
+            + ("; the markers on the right edge are the paper's Table 2 values." if paper else "."),
+        )
 
 
 def _runs_table(doc: Document, metrics: list[GroupMetrics], root: Path) -> None:
@@ -405,7 +477,7 @@ def _table2(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> Non
     )
 
 
-def _aggregate(doc: Document, metrics: list[GroupMetrics], envs: list[str], reps: int) -> None:
+def _aggregate(doc: Document, aggs: list[Aggregate], envs: list[str], reps: int) -> None:
     doc.heading(1, "Aggregate statistics over seeds")
     doc.para(
         f"In the manner of rliable: a run's score is the mean return of its last {EVAL_LAST} "
@@ -414,7 +486,6 @@ def _aggregate(doc: Document, metrics: list[GroupMetrics], envs: list[str], reps
         "the group's seeds with replacement). With fewer than 4 seeds the IQM cuts nothing and "
         "equals the mean. Few seeds give wide intervals: read them, not only the point."
     )
-    aggs = aggregates(metrics, reps)
     doc.table(
         [
             "group",
@@ -459,10 +530,9 @@ def _pi(x: Aggregate, y: Aggregate, reps: int) -> str:
     return _ci(probability_of_improvement_ci(x.scores, y.scores, reps), n, lambda v: f"{v:.2f}")
 
 
-def _figures(doc, images, metrics, envs, thresholds, window, reps) -> None:
+def _figures(doc, images, used, metrics, envs, thresholds, window, reps) -> None:
     doc.heading(1, "Figures")
     doc.heading(2, "Return per training episode")
-    used: set[str] = set()
     for gm in metrics:
         name = _unique(f"training_{gm.group.slug}.png", used)
         t = thresholds[gm.group.env_id]
@@ -486,25 +556,18 @@ def _figures(doc, images, metrics, envs, thresholds, window, reps) -> None:
         )
     for env in envs:
         env_metrics = [gm for gm in metrics if gm.group.env_id == env]
-        suffix = "" if len(envs) == 1 else "_" + "".join(c if c.isalnum() else "_" for c in env)
-        heading = "Comparison of groups" + ("" if len(envs) == 1 else f" ({env})")
-        doc.heading(2, heading)
-        for against, what in (
-            ("steps", "environment steps"),
-            ("time", "wall-clock time"),
-        ):
-            name = _unique(f"compare_{against}{suffix}.png", used)
-            images[name] = figures.comparison_figure(env_metrics, thresholds[env], reps, against)
-            doc.image(
-                name,
-                f"Evaluation return against {what}",
-                f"Mean evaluation return against {what}, with a 95% bootstrap band over seeds"
-                + (
-                    " (over the steps every seed of a group has reached)."
-                    if against == "steps"
-                    else " (interpolated over the time span every seed of a group covers)."
-                ),
-            )
+        doc.heading(
+            2, "Evaluation return against wall-clock time" + ("" if len(envs) == 1 else f" ({env})")
+        )
+        name = _unique(f"compare_time{_env_suffix(env, envs)}.png", used)
+        images[name] = figures.comparison_figure(env_metrics, thresholds[env], reps, "time")
+        doc.image(
+            name,
+            "Evaluation return against wall-clock time",
+            "Mean evaluation return against wall-clock time, with a 95% bootstrap band over "
+            "seeds (interpolated over the time span every seed of a group covers). Against "
+            "environment steps: At a glance.",
+        )
     doc.heading(2, "Overestimation and critic disagreement")
     name = _unique("overestimation.png", used)
     images[name] = figures.overestimation_figure(metrics, reps)

@@ -76,6 +76,26 @@ def _band(ax, x: np.ndarray, ys: np.ndarray, color, label: str, reps: int) -> No
             ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
 
 
+def _steps_axis(ax) -> None:
+    """Environment steps as 50k, 1.5M: seven-digit tick labels crowd a figure."""
+    from matplotlib.ticker import FuncFormatter
+
+    def label(v: float, _pos: int) -> str:
+        if abs(v) >= 1e6:
+            return f"{v / 1e6:g}M"
+        return f"{v / 1e3:g}k" if abs(v) >= 1e3 else f"{v:g}"
+
+    ax.xaxis.set_major_formatter(FuncFormatter(label))
+    ax.set_xlabel("environment steps")
+
+
+def time_unit(seconds: float) -> tuple[float, str]:
+    """The unit a wall-clock axis reads best in: seconds, minutes or hours."""
+    if seconds >= 2 * 3600:
+        return 3600.0, "h"
+    return (60.0, "min") if seconds >= 2 * 60 else (1.0, "s")
+
+
 def _threshold(ax, threshold: float | None) -> None:
     if threshold is not None:
         ax.axhline(threshold, color="green", ls="--", lw=1, label=f"solved ({threshold:g})")
@@ -156,9 +176,11 @@ def comparison_figure(
     metrics: list[GroupMetrics], threshold: float | None, reps: int, against: str
 ) -> bytes:
     """Mean evaluation return of every group against environment steps or wall-clock time,
-    with a 95% bootstrap band over seeds."""
-    fig = Figure(figsize=(9, 5))
+    with a 95% bootstrap band over seeds. Against steps, each paper preset's Table 2 value
+    is a marker at the right edge: the paper reports it at the end of its own training."""
+    fig = Figure(figsize=(10, 5))
     ax = fig.add_subplot()
+    curves = []
     for gm, color in zip(metrics, _colors(len(metrics)), strict=True):
         evals = [m.run.evals for m in gm.runs if m.run.evals["step"].size]
         if not evals:
@@ -168,26 +190,36 @@ def comparison_figure(
         else:
             x, ys = _on_common_time([(e["wall_time"], e["return_mean"]) for e in evals])
         if x.size:
-            shown = f"{ys.shape[0]} seed(s)"
-            if ys.shape[0] < len(evals):  # the seeds' evaluations share no step or time span
-                shown = f"{ys.shape[0]} of {len(evals)} seeds: no common span"
-            _band(ax, x, ys, color, f"{gm.group.label} ({shown})", reps)
-            paper = PAPER_TABLE2.get(gm.group.label) if gm.group.env_id == PAPER_ENV else None
-            if paper is not None:  # where the paper's Table 2 puts this preset
-                ax.axhline(paper[0], color=color, ls=":", lw=1.2,
-                           label=f"paper's Table 2, {gm.group.label}: {paper[0]:g}")  # fmt: skip
+            curves.append((gm, color, x, ys, len(evals)))
+    scale, unit = time_unit(max((float(c[2][-1]) for c in curves), default=0.0))
+    paper_drawn = False
+    for gm, color, x, ys, n in curves:
+        shown = f"{ys.shape[0]} seed(s)"
+        if ys.shape[0] < n:  # the seeds' evaluations share no step or time span
+            shown = f"{ys.shape[0]} of {n} seeds: no common span"
+        _band(ax, x if against == "steps" else x / scale, ys, color,
+              f"{gm.group.label} ({shown})", reps)  # fmt: skip
+        paper = PAPER_TABLE2.get(gm.group.label) if gm.group.env_id == PAPER_ENV else None
+        if paper is not None and against == "steps":
+            ax.plot(1.0, paper[0], marker="<", ms=9, color=color, mec="black", mew=0.6,
+                    transform=ax.get_yaxis_transform(), clip_on=False, zorder=6)  # fmt: skip
+            paper_drawn = True
+    if paper_drawn:
+        ax.plot([], [], marker="<", ms=9, ls="none", color="lightgray", mec="black", mew=0.6,
+                label="paper's Table 2 value\n(end of its training)")  # fmt: skip
     _threshold(ax, threshold)
     band = "line: mean over seeds; band: 95% bootstrap CI of the mean (3+ seeds)"
     if against == "steps":
-        ax.set_xlabel("environment steps")
+        _steps_axis(ax)
         ax.set_title(f"Evaluation return against environment steps\n({band})", fontsize=11)
     else:
-        ax.set_xlabel("wall-clock time (s)")
+        ax.set_xlabel(f"wall-clock time ({unit})")
         ax.set_title(f"Evaluation return against wall-clock time\n({band})", fontsize=11)
     ax.set_ylabel("mean evaluation return")
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=8, loc="best")
+        # Beside the axes: the curves fill the plot, and the paper's markers sit on its edge.
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0)
     fig.tight_layout()
     return _png(fig)
 
@@ -237,7 +269,8 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
         else:
             ax.text(0.5, 0.5, "no evaluation yet", ha="center", transform=ax.transAxes)
         ax.set_title(f"{gm.group.label} ({len(gm.runs)} seed(s))", fontsize=9)
-        ax.set_xlabel("environment steps", fontsize=8)
+        _steps_axis(ax)
+        ax.xaxis.label.set_size(8)
         ax.set_ylabel("return from s₀ (mean over seeds)", fontsize=8)
         ax.grid(alpha=0.3)
     fig.suptitle("Overestimation: critic estimate vs. discounted return earned", fontsize=11)
@@ -260,7 +293,7 @@ def disagreement_figure(metrics: list[GroupMetrics], reps: int) -> bytes | None:
             drawn += 1
     if not drawn:
         return None
-    ax.set_xlabel("environment steps")
+    _steps_axis(ax)
     ax.set_ylabel("std across critics of Q_i(s, a)")
     ax.set_title("Critic disagreement on training batches (mean over seeds)")
     ax.grid(alpha=0.3)
