@@ -37,7 +37,8 @@ train: $(STAMP)
 	$(BIN)/td3lab report $(OUT)
 
 # The tests use one thread each (tests/conftest.py), so one worker per core; a test file's
-# tests stay in one worker only where they share a module fixture (xdist_group).
+# tests stay in one worker only where they share a module fixture (xdist_group); the
+# session fixture `reference` (a few seconds) is trained once per worker.
 test: $(STAMP)
 	$(BIN)/python -m pytest -n auto --dist loadgroup --durations=15
 

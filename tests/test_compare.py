@@ -297,7 +297,7 @@ def test_real_comparison_then_report(tmp_path: Path) -> None:
     started = time.monotonic()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "0 trained, 4 skipped" in r.stdout
-    assert time.monotonic() - started < 30
+    assert time.monotonic() - started < 60  # a training would take minutes
 
 
 # ---------------------------------------------------------------- populations

@@ -257,7 +257,7 @@ def test_kill_after_the_final_checkpoint_is_completed_by_compare(tmp_path, refer
     assert json.loads((run / "run.json").read_text())["status"] == "running"
     assert len(layout.list_checkpoints(run)) == 4  # keep_checkpoints 3, killed before pruning
     compare = ["compare", "--algos", "td3", "--seeds", "5", "--env", "Pendulum-v1"]
-    compare += ["--total-steps", "2000", "--out", str(out)]
+    compare += ["--total-steps", "2000", "--out", str(out), "--threads", "1"]
     compare += [a for s in SETS for a in ("--set", s)]
     r = run_cli(*compare)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -173,7 +173,7 @@ WALL = {"wall_time", "updates_per_s"}
 def compare_argv(out, algos="td3"):
     argv = ["compare", "--algos", algos, "--seeds", "0-2", "--env", "Pendulum-v1",
             "--total-steps", "1500", "--out", str(out), "--progress-every", "0",
-            "--population", "on"]  # fmt: skip
+            "--population", "on", "--threads", "1"]  # fmt: skip
     for item in TINY:
         argv += ["--set", item]
     return argv

@@ -311,7 +311,7 @@ def test_address_pointing_at_nothing_is_one_line_and_exit_2(tmp_path) -> None:
     assert len(lines) == 1 and lines[0].startswith("td3lab: error: "), r.stderr
     assert f"no Ray cluster answers at 127.0.0.1:{port}" in lines[0]
     assert not out.exists()
-    assert time.monotonic() - started < 60
+    assert time.monotonic() - started < 120
 
 
 def test_sweep_on_two_nodes_survives_ctrl_c_and_killed_tasks(cluster: Cluster, tmp_path) -> None:

@@ -268,6 +268,39 @@ def test_at_a_glance_ranks_groups_beside_the_paper(synthetic: Path, tmp_path: Pa
     assert "](compare_steps.png)" in glance
 
 
+def test_at_a_glance_of_a_grid_over_a_paper_preset(tmp_path: Path) -> None:
+    """Groups of one paper preset split by a grid value each stand beside its value, and
+    the figure marks it; a group with no evaluation yet is listed last, unscored."""
+    from td3lab.report import figures
+
+    root = tmp_path / "runs"
+    for lr in (0.001, 0.0003):
+        for seed in range(3):
+            write_run(root / f"td3-3c__actor_lr={lr}__seed{seed}", "td3-3c", seed,
+                      ramp(0.0), alternating(100.0 + seed, 1.0, 10), actor_lr=lr)  # fmt: skip
+    write_run(root / "td3__seed0", "td3", 0, ramp(0.0), np.zeros(0))
+    a = analyse([root])
+    md = build_report([root], tmp_path / "report", reps=200).markdown.read_text()
+    glance = section(md, "At a glance")
+    rows = [line for line in glance.splitlines() if line.startswith("| td3")]
+    assert [r.split("|")[1].strip() for r in rows][-1] == "td3"  # unscored: last
+    assert sum(r.endswith("| 270 |") for r in rows) == 2 and rows[-1].endswith("| — |")
+    assert "`td3` is not in the paper" in glance
+    assert "markers on the right edge are the paper's Table 2 values" in glance
+    _, marked = figures.comparison_figure(a.metrics, 300.0, 200, "steps")
+    assert marked
+    _, marked = figures.comparison_figure(a.metrics, 300.0, 200, "time")
+    assert not marked  # the paper gives no time to compare with
+
+
+def test_at_a_glance_before_any_evaluation(tmp_path: Path) -> None:
+    write_run(tmp_path / "runs" / "ddpg__seed0", "ddpg", 0, ramp(0.0), np.zeros(0))
+    md = build_report([tmp_path / "runs"], tmp_path / "report", reps=200).markdown.read_text()
+    glance = section(md, "At a glance")
+    assert "No group has an evaluation yet." in glance and "ranked" not in glance
+    assert "markers on the right edge" not in glance and "`td3` is not" not in glance
+
+
 def test_grid_values_split_a_preset_into_groups(tmp_path: Path) -> None:
     for lr in (1e-3, 3e-4):
         for seed in (0, 1):

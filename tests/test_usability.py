@@ -22,6 +22,7 @@ def test_compare_shows_progress_lines_without_a_terminal(tmp_path):
     r = run_cli(
         "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "4000",
         *PENDULUM, "--set", "eval_every=1000", "--out", str(out), "--progress-every", "0.5",
+        "--threads", "1",
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     text = r.stdout

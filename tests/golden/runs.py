@@ -1,7 +1,7 @@
 """Golden outputs: the rows of short fixed-seed runs, kept to show that a change of the
 code's shape changed no result (tests/test_golden.py checks the fp32-eager ones).
 
-    python tests/golden/runs.py record --mode fp32-eager   # write tests/golden/fp32-eager/
+    python tests/golden/runs.py record --mode fp32-eager   # write tests/golden/MACHINE/fp32-eager/
     python tests/golden/runs.py check --mode default       # train again, compare
 
 Runs go through the `td3lab train` command, so that they mean the same before and after

@@ -27,6 +27,7 @@ from td3lab.report.metrics import (
     aggregates,
     env_threshold,
     group_metrics,
+    paper_reward,
     reward_scale,
 )
 from td3lab.report.runs import Run, find_runs, group_runs, load_run
@@ -239,7 +240,7 @@ def _at_a_glance(
         pairs = [(gm, ag) for gm, ag in zip(a.metrics, aggs, strict=True) if gm.group.env_id == env]
         ranked = sorted(pairs, key=lambda p: -p[1].mean[0] if p[1].scores.size else math.inf)
         t = a.thresholds[env]
-        paper = env == PAPER_ENV and any(gm.group.algo in PAPER_TABLE2 for gm, _ in pairs)
+        paper = any(paper_reward(gm.group) is not None for gm, _ in pairs)
         if len(a.envs) > 1:
             doc.heading(2, env)
         header = [
@@ -259,38 +260,52 @@ def _at_a_glance(
                 gm.group.label,
                 _seeds(gm),
                 f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}",
-                _ci(ag.mean, ag.scores.size),
+                _ci(ag.mean, ag.scores.size)
+                + ("" if ag.scores.size in (0, gm.n_seeds) else f" (n={ag.scores.size})"),
                 _summary(gm.train_last, gm.n_seeds),
             ]
             row += [] if t is None else [f"{reached}/{gm.n_seeds}"]
             if paper:
-                value = PAPER_TABLE2.get(gm.group.algo)
-                row.append("—" if value is None else _num(value[0], 0))
+                row.append(_num(paper_reward(gm.group), 0))
             rows.append(row)
         doc.table(header, rows)
         scored = [(gm, ag) for gm, ag in ranked if ag.scores.size]
-        doc.para(
-            f"Rows are ranked by the mean over seeds of each run's last {EVAL_LAST} evaluations "
-            f"(deterministic policy): "
-            + " > ".join(f"{gm.group.label} {_num(ag.mean[0])}" for gm, ag in scored)
-            + ". Groups whose intervals overlap are not told apart by these seeds; the "
-            "probability of improvement below says how often one group's runs beat another's."
-            + (
-                " The paper's values are one run each, at the end of its own training "
-                "(1,000,000 steps in its Table 1); `td3` is not in the paper."
-                if paper
-                else ""
+        text = "No group has an evaluation yet."
+        if scored:
+            text = (
+                f"Rows are ranked by the mean over seeds of each run's last {EVAL_LAST} "
+                "evaluations (deterministic policy): "
+                + " > ".join(f"{gm.group.label} {_num(ag.mean[0])}" for gm, ag in scored)
+                + ". Groups whose intervals overlap are not told apart by these seeds"
+                + (
+                    "; the probability of improvement below says how often one group's runs "
+                    "beat another's."
+                    if len(scored) >= 2
+                    else "."
+                )
             )
-        )
+        if paper:
+            text += (
+                " The paper's values are one run each, at the end of its own training "
+                "(1,000,000 steps in its Table 1)"
+                + (
+                    "; `td3` is not in the paper."
+                    if any(gm.group.algo == "td3" for gm, _ in pairs)
+                    else "."
+                )
+            )
+        doc.para(text)
         name = _unique(f"compare_steps{_env_suffix(env, a.envs)}.png", used)
         env_metrics = [gm for gm, _ in pairs]
-        images[name] = figures.comparison_figure(env_metrics, t, reps, "steps")
+        images[name], marked = figures.comparison_figure(env_metrics, t, reps, "steps")
         doc.image(
             name,
             "Evaluation return against environment steps",
             "Mean evaluation return against environment steps, with a 95% bootstrap band over "
             "seeds (over the steps every seed of a group has reached)"
-            + ("; the markers on the right edge are the paper's Table 2 values." if paper else "."),
+            + (
+                "; the markers on the right edge are the paper's Table 2 values." if marked else "."
+            ),
         )
 
 
@@ -560,7 +575,7 @@ def _figures(doc, images, used, metrics, envs, thresholds, window, reps) -> None
             2, "Evaluation return against wall-clock time" + ("" if len(envs) == 1 else f" ({env})")
         )
         name = _unique(f"compare_time{_env_suffix(env, envs)}.png", used)
-        images[name] = figures.comparison_figure(env_metrics, thresholds[env], reps, "time")
+        images[name], _ = figures.comparison_figure(env_metrics, thresholds[env], reps, "time")
         doc.image(
             name,
             "Evaluation return against wall-clock time",

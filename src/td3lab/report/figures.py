@@ -15,10 +15,9 @@ from matplotlib.figure import Figure
 from td3lab.report import stats
 from td3lab.report.metrics import (
     MIN_SEEDS_FOR_CI,
-    PAPER_ENV,
     PAPER_FIGURE,
-    PAPER_TABLE2,
     GroupMetrics,
+    paper_reward,
 )
 
 DPI = 100
@@ -174,10 +173,11 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
 
 def comparison_figure(
     metrics: list[GroupMetrics], threshold: float | None, reps: int, against: str
-) -> bytes:
+) -> tuple[bytes, bool]:
     """Mean evaluation return of every group against environment steps or wall-clock time,
-    with a 95% bootstrap band over seeds. Against steps, each paper preset's Table 2 value
-    is a marker at the right edge: the paper reports it at the end of its own training."""
+    with a 95% bootstrap band over seeds, and whether it marks a paper value. Against steps,
+    each paper preset's Table 2 value is a marker at the right edge of its drawn curve: the
+    paper reports it at the end of its own training."""
     fig = Figure(figsize=(10, 5))
     ax = fig.add_subplot()
     curves = []
@@ -199,14 +199,16 @@ def comparison_figure(
             shown = f"{ys.shape[0]} of {n} seeds: no common span"
         _band(ax, x if against == "steps" else x / scale, ys, color,
               f"{gm.group.label} ({shown})", reps)  # fmt: skip
-        paper = PAPER_TABLE2.get(gm.group.label) if gm.group.env_id == PAPER_ENV else None
+        paper = paper_reward(gm.group)
         if paper is not None and against == "steps":
-            ax.plot(1.0, paper[0], marker="<", ms=9, color=color, mec="black", mew=0.6,
+            ax.plot(1.0, paper, marker="<", ms=9, color=color, mec="black", mew=0.6,
                     transform=ax.get_yaxis_transform(), clip_on=False, zorder=6)  # fmt: skip
             paper_drawn = True
     if paper_drawn:
         ax.plot([], [], marker="<", ms=9, ls="none", color="lightgray", mec="black", mew=0.6,
                 label="paper's Table 2 value\n(end of its training)")  # fmt: skip
+    if not curves:
+        ax.text(0.5, 0.5, "no evaluation yet", ha="center", transform=ax.transAxes)
     _threshold(ax, threshold)
     band = "line: mean over seeds; band: 95% bootstrap CI of the mean (3+ seeds)"
     if against == "steps":
@@ -221,7 +223,7 @@ def comparison_figure(
         # Beside the axes: the curves fill the plot, and the paper's markers sit on its edge.
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0)
     fig.tight_layout()
-    return _png(fig)
+    return _png(fig), paper_drawn
 
 
 def _on_common_time(

@@ -36,6 +36,13 @@ PAPER_TABLE2 = {
 }
 PAPER_FIGURE = {"ddpg": 2, "td3-1c": 3, "td3-3c": 4, "td3-new-layers": 5}
 
+
+def paper_reward(group: Group) -> float | None:
+    """The paper's Table 2 reward for a group of its presets on its environment."""
+    value = PAPER_TABLE2.get(group.algo) if group.env_id == PAPER_ENV else None
+    return None if value is None else value[0]
+
+
 NAN = float("nan")
 # Fewer seeds than this give no interval, in tables or figures: a percentile bootstrap of
 # 2 values only ever returns their min and max (or, for a probability of improvement,
