@@ -15,9 +15,7 @@ from td3lab.report.metrics import (
     EVAL_LAST,
     LAST_FRACTION,
     MIN_SEEDS_FOR_CI,
-    PAPER_ENV,
     PAPER_FIGURE,
-    PAPER_TABLE2,
     STABILITY_LOWEST,
     STABILITY_WORDS,
     TRAIN_LAST,
@@ -27,7 +25,7 @@ from td3lab.report.metrics import (
     aggregates,
     env_threshold,
     group_metrics,
-    paper_reward,
+    paper_table2,
     reward_scale,
 )
 from td3lab.report.runs import Run, find_runs, group_runs, load_run
@@ -72,16 +70,26 @@ def _summary(s: Summary, n_seeds: int, fmt=_num) -> str:
     return text if s.n == n_seeds else f"{text} (n={s.n})"
 
 
-def _ci(point_lo_hi: tuple[float, float, float], n: int, fmt=_num) -> str:
-    """Point [lo, hi]; with fewer than MIN_SEEDS_FOR_CI seeds the point alone, marked."""
+def _ci(point_lo_hi: tuple[float, float, float], n: int, fmt=_num, of: int | None = None) -> str:
+    """Point [lo, hi]; with fewer than MIN_SEEDS_FOR_CI seeds the point alone, marked; and,
+    as `_summary` does, `(n=k)` when it rests on fewer than the group's `of` seeds."""
     point, lo, hi = point_lo_hi
     if not math.isfinite(point):
         return "—"
     if n < 2:
         return f"{fmt(point)} (1 seed, no CI)"
+    text = f"{fmt(point)} [{fmt(lo)}, {fmt(hi)}]"
     if n < MIN_SEEDS_FOR_CI:
-        return f"{fmt(point)} ({n} seeds, too few for a CI)"
-    return f"{fmt(point)} [{fmt(lo)}, {fmt(hi)}]"
+        text = f"{fmt(point)} ({n} seeds, too few for a CI)"
+    return text if of is None or n == of else f"{text} (n={n})"
+
+
+def _paper_cell(gm: GroupMetrics, i: int) -> str:
+    """Column i of the paper's Table 2 row for this group (`paper_table2`), or —."""
+    row = paper_table2(gm.group)
+    if row is None:
+        return "—"
+    return _num(row[i], 0) if isinstance(row[i], float) else row[i]
 
 
 def _seeds(gm: GroupMetrics) -> str:
@@ -240,7 +248,7 @@ def _at_a_glance(
         pairs = [(gm, ag) for gm, ag in zip(a.metrics, aggs, strict=True) if gm.group.env_id == env]
         ranked = sorted(pairs, key=lambda p: -p[1].mean[0] if p[1].scores.size else math.inf)
         t = a.thresholds[env]
-        paper = any(paper_reward(gm.group) is not None for gm, _ in pairs)
+        paper = any(paper_table2(gm.group) is not None for gm, _ in pairs)
         if len(a.envs) > 1:
             doc.heading(2, env)
         header = [
@@ -260,13 +268,12 @@ def _at_a_glance(
                 gm.group.label,
                 _seeds(gm),
                 f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}",
-                _ci(ag.mean, ag.scores.size)
-                + ("" if ag.scores.size in (0, gm.n_seeds) else f" (n={ag.scores.size})"),
+                _ci(ag.mean, ag.scores.size, of=gm.n_seeds),
                 _summary(gm.train_last, gm.n_seeds),
             ]
             row += [] if t is None else [f"{reached}/{gm.n_seeds}"]
             if paper:
-                row.append(_num(paper_reward(gm.group), 0))
+                row.append(_paper_cell(gm, 0))
             rows.append(row)
         doc.table(header, rows)
         scored = [(gm, ag) for gm, ag in ranked if ag.scores.size]
@@ -354,12 +361,6 @@ def _table2(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> Non
         "one run each) stand beside ours; `td3` is not in the paper."
     )
 
-    def paper(gm: GroupMetrics, i: int) -> str:
-        if gm.group.env_id != PAPER_ENV or gm.group.algo not in PAPER_TABLE2:
-            return "—"
-        value = PAPER_TABLE2[gm.group.algo][i]
-        return _num(value, 0) if isinstance(value, float) else value
-
     doc.heading(2, "Average reward and stability")
     doc.table(
         [
@@ -382,8 +383,8 @@ def _table2(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> Non
                 _summary(gm.eval_std_late, gm.n_seeds),
                 _summary(gm.max_drop, gm.n_seeds),
                 gm.stability,
-                paper(gm, 0),
-                paper(gm, 1),
+                _paper_cell(gm, 0),
+                _paper_cell(gm, 1),
             ]
             for gm in metrics
         ],
@@ -415,7 +416,7 @@ def _table2(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> Non
                 _summary(gm.updates_per_s, gm.n_seeds),
                 gm.devices,
                 _num(fastest / gm.steps_per_s.mean, 2) if gm.steps_per_s.mean > 0 else "—",
-                paper(gm, 2),
+                _paper_cell(gm, 2),
             ]
             for gm in metrics
         ],

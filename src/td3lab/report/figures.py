@@ -17,7 +17,7 @@ from td3lab.report.metrics import (
     MIN_SEEDS_FOR_CI,
     PAPER_FIGURE,
     GroupMetrics,
-    paper_reward,
+    paper_table2,
 )
 
 DPI = 100
@@ -191,17 +191,20 @@ def comparison_figure(
             x, ys = _on_common_time([(e["wall_time"], e["return_mean"]) for e in evals])
         if x.size:
             curves.append((gm, color, x, ys, len(evals)))
-    scale, unit = time_unit(max((float(c[2][-1]) for c in curves), default=0.0))
+    scale, unit = (
+        (1.0, "")
+        if against == "steps"
+        else time_unit(max((float(c[2][-1]) for c in curves), default=0.0))
+    )
     paper_drawn = False
     for gm, color, x, ys, n in curves:
         shown = f"{ys.shape[0]} seed(s)"
         if ys.shape[0] < n:  # the seeds' evaluations share no step or time span
             shown = f"{ys.shape[0]} of {n} seeds: no common span"
-        _band(ax, x if against == "steps" else x / scale, ys, color,
-              f"{gm.group.label} ({shown})", reps)  # fmt: skip
-        paper = paper_reward(gm.group)
+        _band(ax, x / scale, ys, color, f"{gm.group.label} ({shown})", reps)
+        paper = paper_table2(gm.group)
         if paper is not None and against == "steps":
-            ax.plot(1.0, paper, marker="<", ms=9, color=color, mec="black", mew=0.6,
+            ax.plot(1.0, paper[0], marker="<", ms=9, color=color, mec="black", mew=0.6,
                     transform=ax.get_yaxis_transform(), clip_on=False, zorder=6)  # fmt: skip
             paper_drawn = True
     if paper_drawn:

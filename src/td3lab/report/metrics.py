@@ -37,10 +37,10 @@ PAPER_TABLE2 = {
 PAPER_FIGURE = {"ddpg": 2, "td3-1c": 3, "td3-3c": 4, "td3-new-layers": 5}
 
 
-def paper_reward(group: Group) -> float | None:
-    """The paper's Table 2 reward for a group of its presets on its environment."""
-    value = PAPER_TABLE2.get(group.algo) if group.env_id == PAPER_ENV else None
-    return None if value is None else value[0]
+def paper_table2(group: Group) -> tuple[float, str, str] | None:
+    """The paper's Table 2 row (reward, stability, time) for a group of one of its presets
+    on its environment, grid-split groups included; None for any other group."""
+    return PAPER_TABLE2.get(group.algo) if group.env_id == PAPER_ENV else None
 
 
 NAN = float("nan")
