@@ -293,6 +293,30 @@ def test_at_a_glance_of_a_grid_over_a_paper_preset(tmp_path: Path) -> None:
     assert not marked  # the paper gives no time to compare with
 
 
+def test_long_group_labels_leave_the_plot_its_width(tmp_path: Path, monkeypatch) -> None:
+    """A grid over several fields gives labels of ~90 characters; beside the axes on one
+    line they would squeeze the evaluation figure into a strip."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from td3lab.report import figures
+
+    root = tmp_path / "runs"
+    for noise, gamma, buffer in ((0.2, 0.99, 1_000_000), (0.1, 0.98, 200_000)):
+        write_run(root / f"td3__{noise}__seed0", "td3", 0, ramp(0.0), alternating(50.0, 5.0, 10),
+                  exploration_noise=noise, exploration_noise_final=noise, gamma=gamma,
+                  buffer_size=buffer)  # fmt: skip
+    a = analyse([root])
+    assert all(len(gm.group.label) > 80 for gm in a.metrics)
+    drawn = []
+    monkeypatch.setattr(figures, "_png", lambda fig: drawn.append(fig) or b"")
+    figures.comparison_figure(a.metrics, 300.0, 200, "steps")
+    (fig,) = drawn
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    whole = fig.get_tightbbox(renderer).width * fig.dpi  # the saved image: bbox "tight"
+    plot = fig.axes[0].get_window_extent(renderer).width
+    assert plot > 0.6 * whole
+
+
 def test_at_a_glance_before_any_evaluation(tmp_path: Path) -> None:
     write_run(tmp_path / "runs" / "ddpg__seed0", "ddpg", 0, ramp(0.0), np.zeros(0))
     md = build_report([tmp_path / "runs"], tmp_path / "report", reps=200).markdown.read_text()

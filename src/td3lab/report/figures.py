@@ -7,6 +7,7 @@ global backend state and no display is ever needed.
 from __future__ import annotations
 
 import io
+import textwrap
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -21,6 +22,16 @@ from td3lab.report.metrics import (
 )
 
 DPI = 100
+
+# Legend labels and titles are wrapped at about this many characters: a grid's group label
+# ("td3 (buffer_size=200000, gamma=0.98, ...)") on one line squeezes the plot to a strip.
+LEGEND_CHARS = 34
+TITLE_CHARS = 80
+PANEL_TITLE_CHARS = 55
+
+
+def _wrap(text: str, width: int) -> str:
+    return textwrap.fill(text, width, break_long_words=False, break_on_hyphens=False)
 
 
 def _png(fig: Figure) -> bytes:
@@ -163,7 +174,8 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
         )
     figure = PAPER_FIGURE.get(gm.group.algo)
     paper = f" (paper's Figure {figure})" if figure else ""
-    ax.set_title(f"{gm.group.label}: return per training episode, {len(runs)} seed(s){paper}")
+    title = f"{gm.group.label}: return per training episode, {len(runs)} seed(s){paper}"
+    ax.set_title(_wrap(title, TITLE_CHARS))
     ax.set_xlabel("training episode")
     ax.set_ylabel("return")
     ax.grid(alpha=0.3)
@@ -201,7 +213,7 @@ def comparison_figure(
         shown = f"{ys.shape[0]} seed(s)"
         if ys.shape[0] < n:  # the seeds' evaluations share no step or time span
             shown = f"{ys.shape[0]} of {n} seeds: no common span"
-        _band(ax, x / scale, ys, color, f"{gm.group.label} ({shown})", reps)
+        _band(ax, x / scale, ys, color, _wrap(f"{gm.group.label} ({shown})", LEGEND_CHARS), reps)
         paper = paper_table2(gm.group)
         if paper is not None and against == "steps":
             ax.plot(1.0, paper[0], marker="<", ms=9, color=color, mec="black", mew=0.6,
@@ -273,7 +285,8 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
             ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, "no evaluation yet", ha="center", transform=ax.transAxes)
-        ax.set_title(f"{gm.group.label} ({len(gm.runs)} seed(s))", fontsize=9)
+        title = f"{gm.group.label} ({len(gm.runs)} seed(s))"
+        ax.set_title(_wrap(title, PANEL_TITLE_CHARS), fontsize=9)
         _steps_axis(ax)
         ax.xaxis.label.set_size(8)
         ax.set_ylabel("return from s₀ (mean over seeds)", fontsize=8)
@@ -294,7 +307,8 @@ def disagreement_figure(metrics: list[GroupMetrics], reps: int) -> bytes | None:
         pairs = [(m.run.train["step"], m.run.train["critic_disagreement"]) for m in gm.runs]
         x, ys = align_on_x([(x, y) for x, y in pairs if x.size])
         if x.size:
-            _band(ax, x, ys, color, f"{gm.group.label} ({ys.shape[0]} seed(s))", reps)
+            label = _wrap(f"{gm.group.label} ({ys.shape[0]} seed(s))", LEGEND_CHARS)
+            _band(ax, x, ys, color, label, reps)
             drawn += 1
     if not drawn:
         return None
