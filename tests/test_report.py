@@ -18,6 +18,7 @@ from td3lab.config import resolve
 from td3lab.report import stats
 from td3lab.report.build import analyse, build_report
 from td3lab.report.metrics import PAPER_TABLE2
+from td3lab.runfolder import layout
 from td3lab.runfolder.layout import LOGS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -541,3 +542,28 @@ def test_summary_rows_follow_from_the_known_curves(synthetic: Path, tmp_path: Pa
     assert len(summary["runs"]) == 5
     walls = [float(r["wall_time_s"]) for r in rows.values()]
     assert summary["total_wall_time_s"] == pytest.approx(sum(walls))
+
+
+def test_run_folders_are_named_relative_to_the_paths_given(tmp_path: Path) -> None:
+    """Run folders given from different parents are named from the folder they share, a
+    single run folder by its own name: never by an absolute path or '.'; the compare
+    commands of every PATH are kept."""
+    study, other = tmp_path / "study" / "sweep", tmp_path / "targeted"
+    write_run(study / "td3__seed0", "td3", 0, ramp(0.0), alternating(50.0, 5.0, 10))
+    write_run(other / "td3-zoo", "td3", 0, ramp(0.0), alternating(60.0, 5.0, 10), gamma=0.98)
+    layout.sweep_logs(study).mkdir()
+    layout.record_command(study, ["compare", "--algos", "td3"])
+    out = tmp_path / "report"
+    build_report([study / "td3__seed0", other / "td3-zoo"], out, reps=200)
+    with open(out / "summary.csv", newline="") as f:
+        folders = sorted(r["folder"] for r in csv.DictReader(f))
+    assert folders == ["study/sweep/td3__seed0", "targeted/td3-zoo"]
+    assert "`targeted/td3-zoo`" in (out / "report.md").read_text()
+    build_report([other / "td3-zoo"], out, reps=200)
+    with open(out / "summary.csv", newline="") as f:
+        assert [r["folder"] for r in csv.DictReader(f)] == ["td3-zoo"]
+    build_report([study, other], out, reps=200)
+    summary = json.loads((out / "summary.json").read_text())
+    (command,) = summary["commands"]
+    assert command.endswith(" td3lab compare --algos td3")
+    assert sorted(r["folder"] for r in summary["runs"]) == folders

@@ -30,7 +30,7 @@ from td3lab.report.metrics import (
 )
 from td3lab.report.runs import Run, find_runs, group_runs, load_run
 from td3lab.report.stats import probability_of_improvement_ci
-from td3lab.report.summary import write_summary
+from td3lab.report.summary import folder_label, label_root, write_summary
 from td3lab.runfolder.files import atomic_write_bytes, atomic_write_text
 from td3lab.text import duration
 
@@ -169,9 +169,9 @@ def build_report(
 
     doc = Document("td3lab report")
     images: dict[str, bytes] = {}
-    root = Path(paths[0]).resolve()
+    root = label_root(paths)
     unfinished = [
-        f"{_rel(m.run.path, root)}: {m.run.state}, "
+        f"{folder_label(m.run.path, root)}: {m.run.state}, "
         f"{m.run.steps_done:,}/{_steps(m.run.total_steps)} steps"
         for gm in a.metrics
         for m in gm.runs
@@ -191,21 +191,13 @@ def build_report(
     for name, data in images.items():
         atomic_write_bytes(out / name, data)
         written.append(out / name)
-    summary = write_summary(out, a.metrics, root, a.thresholds)
+    summary = write_summary(out, a.metrics, paths, a.thresholds)
     md, page = out / "report.md", out / "report.html"
     atomic_write_text(md, doc.markdown())
     atomic_write_text(page, doc.html(images))
     return ReportResult(
         md, page, written, len(a.runs), len(a.metrics), unfinished, a.warnings, summary
     )
-
-
-def _rel(path: Path, root: Path) -> str:
-    """A run folder as the user knows it: relative to the first PATH when it is inside it."""
-    path = path.resolve()
-    if path == root:
-        return path.name
-    return str(path.relative_to(root)) if root in path.parents else str(path)
 
 
 def _steps(n: int | None) -> str:
@@ -326,7 +318,7 @@ def _runs_table(doc: Document, metrics: list[GroupMetrics], root: Path) -> None:
                 [
                     gm.group.label,
                     str(r.seed),
-                    f"`{_rel(r.path, root)}`",
+                    f"`{folder_label(r.path, root)}`",
                     r.state,
                     f"{r.steps_done:,} / {_steps(r.total_steps)}",
                     str(r.episodes["return"].size),

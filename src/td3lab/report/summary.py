@@ -9,6 +9,7 @@ import csv
 import io
 import json
 import math
+import os
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,7 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path, threshold: float | None
         "algo": run.algo,
         "env_id": run.env_id,
         "seed": run.seed,
-        "folder": _rel(run.path, root),
+        "folder": folder_label(run.path, root),
         "status": run.state,
         "steps_done": run.steps_done,
         "total_steps": run.total_steps,
@@ -90,9 +91,10 @@ def collapses(curve: np.ndarray, depth: float) -> int:
 
 
 def write_summary(
-    out: Path, metrics: list[GroupMetrics], root: Path, thresholds: dict[str, Any]
+    out: Path, metrics: list[GroupMetrics], paths: list[Path], thresholds: dict[str, Any]
 ) -> list[Path]:
     """summary.csv and summary.json into `out`, each atomically; their paths."""
+    root = label_root(paths)
     rows = [
         run_row(gm, m, root, thresholds.get(gm.group.env_id)) for gm in metrics for m in gm.runs
     ]
@@ -106,7 +108,7 @@ def write_summary(
     document = {
         "generated": date.today().isoformat(),
         "runs": rows,
-        "commands": commands(root),
+        "commands": [line for path in paths for line in commands(Path(path))],
         "machines": sorted({json.dumps(_machine(r), sort_keys=True) for r in rows}, key=str),
         "total_wall_time_s": total_wall_time(metrics),
         "torch_versions": _distinct(rows, "torch_version"),
@@ -158,8 +160,15 @@ def _f(x: Any) -> float | None:
     return round(x, 6) if math.isfinite(x) else None
 
 
-def _rel(path: Path, root: Path) -> str:
-    try:
-        return str(Path(path).resolve().relative_to(root.resolve())) or "."
-    except ValueError:
-        return str(path)
+def label_root(paths: list[Path]) -> Path:
+    """The folder every PATH of the report lies in: run folders are named relative to it."""
+    return Path(os.path.commonpath([Path(p).resolve() for p in paths]))
+
+
+def folder_label(path: Path, root: Path) -> str:
+    """A run folder as the user knows it: relative to `label_root`, or its own name when
+    it is that folder (one run folder given)."""
+    path = Path(path).resolve()
+    if path == root:
+        return path.name
+    return str(path.relative_to(root)) if root in path.parents else str(path)
