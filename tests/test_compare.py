@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from td3lab.cli import main
+from td3lab.config import resolve
 from td3lab.report.runs import group_runs, load_run
 from td3lab.runfolder import layout
 from td3lab.sweep import plan as compare
@@ -126,6 +127,46 @@ def test_every_pair_runs_once_then_is_skipped(
     assert "0 trained, 4 skipped" in printed
 
 
+def planned_split(capsys) -> tuple[int, int]:
+    """(workers, threads) from the plan line of a `compare`."""
+    found = re.search(r"(\d+) worker\(s\) × (\d+) thread\(s\)", capsys.readouterr().out)
+    assert found, "no plan line"
+    return int(found[1]), int(found[2])
+
+
+def test_workers_auto_is_one_training_per_core_that_fits(
+    fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """`--workers auto`: one 1-thread training per core, never more than the runs, fewer
+    when memory holds fewer, one when the runs train on a GPU."""
+    import torch
+
+    from td3lab.train import loop, memory
+
+    cores = compare.cpu_cores()
+    out = tmp_path / "cmp"
+    assert run_compare(out, "--workers", "auto") == 0
+    workers = min(4, cores)
+    assert planned_split(capsys) == (workers, cores // workers)
+    assert {c["argv"][c["argv"].index("--threads") + 1] for c in calls(fake)} == {
+        str(cores // workers)
+    }
+    assert (
+        run_compare(tmp_path / "t", "--workers", "auto", "--threads", str(cores), "--dry-run") == 0
+    )
+    assert planned_split(capsys) == (1, cores)
+
+    cfg = resolve(algo="td3", env_id="Pendulum-v1")
+    one = memory.need(cfg, 3, 1).host(torch.device("cpu"))
+    monkeypatch.setattr(memory, "available_host", lambda: one + one // 2)
+    assert run_compare(tmp_path / "m", "--workers", "auto", "--dry-run") == 0
+    assert planned_split(capsys) == (1, cores)
+    monkeypatch.setattr(memory, "available_host", lambda: None)
+    monkeypatch.setattr(loop, "resolve_device", lambda device: torch.device("cuda"))
+    assert run_compare(tmp_path / "g", "--workers", "auto", "--dry-run") == 0
+    assert planned_split(capsys)[0] == 1
+
+
 @pytest.mark.parametrize("population", ["off", "auto"])
 def test_runs_train_seed_by_seed(
     fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, population: str
@@ -201,6 +242,8 @@ def test_run_stopped_by_a_signal_is_not_a_failure(
         (["--algos", "ddpg,sac"], "unknown preset(s) sac"),
         (["--algos", "ddpg", "--workers", "999"], "exceeds the"),
         (["--algos", "ddpg", "--workers", "1", "--threads", "999"], "exceeds the"),
+        (["--algos", "ddpg", "--workers", "auto", "--threads", "999"], "--threads 999 exceeds"),
+        (["--algos", "ddpg", "--workers", "two"], "expects a number or auto, not 'two'"),
         (["--algos", "ddpg", "--grid", "actor_lr"], "--grid expects FIELD=v1,v2"),
         (["--algos", "ddpg", "--grid", "seed=1,2"], "use --seeds"),
         (["--algos", "ddpg", "--set", "no_such_field=1"], "unknown config key"),

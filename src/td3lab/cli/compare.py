@@ -18,6 +18,16 @@ RAY_ONLY = {
 }
 
 
+def workers_value(text: str) -> int | str:
+    """`--workers`: a count, or `auto`."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expects a number or auto, not {text!r}") from None
+
+
 def _check_backend_options(args: argparse.Namespace) -> None:
     backend = getattr(args, "backend", "local")
     if backend == "local":
@@ -109,7 +119,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="K",
         help="at most K runs in one population (default: as many as fit in memory)",
     )
-    p.add_argument("--workers", type=int, help="local: trainings at once (default 1)")
+    p.add_argument(
+        "--workers",
+        type=workers_value,
+        help="local: trainings at once, or auto: one per core (per --threads cores), as many "
+        "as fit in memory, one on a GPU (default 1)",
+    )
     p.add_argument(
         "--threads",
         type=int,

@@ -15,9 +15,11 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from td3lab.errors import UsageError
 from td3lab.runfolder import layout
 from td3lab.sweep.plan import (
     Planned,
+    auto_workers,
     child_env,
     cpu_cores,
     job_argv,
@@ -45,12 +47,21 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is None:
         args.workers = 1
     cores = cpu_cores()
+    auto = args.workers == "auto"
+    if auto:
+        if args.threads is not None and args.threads > cores:
+            raise UsageError(
+                f"--threads {args.threads} exceeds the {cores} CPU core(s) this process may use"
+            )
+        args.workers = 1  # until the jobs are known; --threads is checked with it
     threads_per_run(args, cores, args.workers)  # refuse an impossible split before planning
     every = progress_every(args)
     runs = plan(args)
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
     jobs = populations(todo, args)
+    if auto:
+        args.workers = auto_workers(jobs, cores, args.threads)
     workers = max(1, min(args.workers, len(jobs)))
     threads = threads_per_run(args, cores, workers)
     plan_text = f"{workers} worker(s) × {threads} thread(s) on {cores} core(s)"
