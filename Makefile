@@ -13,8 +13,8 @@ SEEDS ?= 0,1,2
 ENV ?= BipedalWalker-v3
 STEPS ?= 1000000
 OUT ?= runs/paper
-# Trainings at a time, each with cores / WORKERS threads; auto: one 1-thread training per
-# core, as many as fit in memory (one on a GPU). On the 2-core machine two at once (one
+# Trainings at a time, each with cores / WORKERS threads; auto: up to one training per
+# core, as many as fit in memory (one on a GPU; docs/speed.md). On the 2-core machine two at once (one
 # thread each) gave ~1.1-1.2x the steps/s of one with both threads; with two threads each
 # they ran ~10x slower.
 WORKERS ?= auto

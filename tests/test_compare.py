@@ -145,19 +145,22 @@ def test_workers_auto_is_one_training_per_core_that_fits(
 
     cores = compare.cpu_cores()
     out = tmp_path / "cmp"
+    monkeypatch.setattr(memory, "available_host", lambda: None)  # as if memory were ample
     assert run_compare(out, "--workers", "auto") == 0
     workers = min(4, cores)
     assert planned_split(capsys) == (workers, cores // workers)
     assert {c["argv"][c["argv"].index("--threads") + 1] for c in calls(fake)} == {
         str(cores // workers)
     }
+    assert run_compare(out, "--workers", "auto") == 0
+    assert "nothing to run" in capsys.readouterr().out
     assert (
         run_compare(tmp_path / "t", "--workers", "auto", "--threads", str(cores), "--dry-run") == 0
     )
     assert planned_split(capsys) == (1, cores)
 
     cfg = resolve(algo="td3", env_id="Pendulum-v1")
-    one = memory.need(cfg, 3, 1).host(torch.device("cpu"))
+    one = memory.need(cfg, 3, 1).host(torch.device("cpu")) + memory.PROCESS
     monkeypatch.setattr(memory, "available_host", lambda: one + one // 2)
     assert run_compare(tmp_path / "m", "--workers", "auto", "--dry-run") == 0
     assert planned_split(capsys) == (1, cores)

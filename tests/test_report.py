@@ -547,7 +547,7 @@ def test_summary_rows_follow_from_the_known_curves(synthetic: Path, tmp_path: Pa
 def test_run_folders_are_named_relative_to_the_paths_given(tmp_path: Path) -> None:
     """Run folders given from different parents are named from the folder they share, a
     single run folder by its own name: never by an absolute path or '.'; the compare
-    commands of every PATH are kept."""
+    commands that trained them are kept, from a run folder's own --out too, once each."""
     study, other = tmp_path / "study" / "sweep", tmp_path / "targeted"
     write_run(study / "td3__seed0", "td3", 0, ramp(0.0), alternating(50.0, 5.0, 10))
     write_run(other / "td3-zoo", "td3", 0, ramp(0.0), alternating(60.0, 5.0, 10), gamma=0.98)
@@ -559,11 +559,12 @@ def test_run_folders_are_named_relative_to_the_paths_given(tmp_path: Path) -> No
         folders = sorted(r["folder"] for r in csv.DictReader(f))
     assert folders == ["study/sweep/td3__seed0", "targeted/td3-zoo"]
     assert "`targeted/td3-zoo`" in (out / "report.md").read_text()
+    (command,) = json.loads((out / "summary.json").read_text())["commands"]  # the run's --out
+    assert command.endswith(" td3lab compare --algos td3")
     build_report([other / "td3-zoo"], out, reps=200)
     with open(out / "summary.csv", newline="") as f:
         assert [r["folder"] for r in csv.DictReader(f)] == ["td3-zoo"]
-    build_report([study, other], out, reps=200)
+    build_report([study, other, study], out, reps=200)
     summary = json.loads((out / "summary.json").read_text())
-    (command,) = summary["commands"]
-    assert command.endswith(" td3lab compare --algos td3")
+    assert summary["commands"] == [command]  # each sweep folder once
     assert sorted(r["folder"] for r in summary["runs"]) == folders

@@ -122,8 +122,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--workers",
         type=workers_value,
-        help="local: trainings at once, or auto: one per core (per --threads cores), as many "
-        "as fit in memory, one on a GPU (default 1)",
+        help="local: trainings at once, or auto: up to one per core (per --threads cores), "
+        "as many as fit in memory, one on a GPU (default 1)",
     )
     p.add_argument(
         "--threads",

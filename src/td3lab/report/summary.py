@@ -34,7 +34,7 @@ COLUMNS = (
 )  # fmt: skip
 
 
-def run_row(gm: GroupMetrics, m: RunMetrics, root: Path, threshold: float | None) -> dict:
+def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float | None) -> dict:
     run, status, ev = m.run, m.run.status, m.run.evals
     best = int(np.argmax(ev["return_mean"])) if ev["return_mean"].size else None
     scale = gm.scale
@@ -91,10 +91,13 @@ def collapses(curve: np.ndarray, depth: float) -> int:
 
 
 def write_summary(
-    out: Path, metrics: list[GroupMetrics], paths: list[Path], thresholds: dict[str, Any]
+    out: Path,
+    metrics: list[GroupMetrics],
+    paths: list[Path],
+    root: Path | None,
+    thresholds: dict[str, Any],
 ) -> list[Path]:
     """summary.csv and summary.json into `out`, each atomically; their paths."""
-    root = label_root(paths)
     rows = [
         run_row(gm, m, root, thresholds.get(gm.group.env_id)) for gm in metrics for m in gm.runs
     ]
@@ -108,7 +111,7 @@ def write_summary(
     document = {
         "generated": date.today().isoformat(),
         "runs": rows,
-        "commands": [line for path in paths for line in commands(Path(path))],
+        "commands": sweep_commands(paths, metrics),
         "machines": sorted({json.dumps(_machine(r), sort_keys=True) for r in rows}, key=str),
         "total_wall_time_s": total_wall_time(metrics),
         "torch_versions": _distinct(rows, "torch_version"),
@@ -138,6 +141,19 @@ def total_wall_time(metrics: list[GroupMetrics]) -> float | None:
     return total if seen else None
 
 
+def sweep_commands(paths: list[Path], metrics: list[GroupMetrics]) -> list[str]:
+    """The compare commands of every sweep folder involved: each PATH and each run's
+    parent (the --out it was trained into), each folder once."""
+    folders = [Path(p) for p in paths] + [m.run.path.parent for gm in metrics for m in gm.runs]
+    seen: set[Path] = set()
+    lines = []
+    for folder in folders:
+        if folder.resolve() not in seen:
+            seen.add(folder.resolve())
+            lines += commands(folder)
+    return lines
+
+
 def commands(root: Path) -> list[str]:
     """The `td3lab compare` commands that wrote into `root`, as its sweep log keeps them."""
     path = layout.sweep_logs(root) / layout.COMMANDS
@@ -160,15 +176,19 @@ def _f(x: Any) -> float | None:
     return round(x, 6) if math.isfinite(x) else None
 
 
-def label_root(paths: list[Path]) -> Path:
-    """The folder every PATH of the report lies in: run folders are named relative to it."""
-    return Path(os.path.commonpath([Path(p).resolve() for p in paths]))
+def label_root(paths: list[Path]) -> Path | None:
+    """The deepest folder every PATH of the report lies in, which run folders are named
+    relative to; None when that is only the filesystem's root (names stay absolute)."""
+    root = Path(os.path.commonpath([Path(p).resolve() for p in paths]))
+    return None if root == Path(root.anchor) else root
 
 
-def folder_label(path: Path, root: Path) -> str:
+def folder_label(path: Path, root: Path | None) -> str:
     """A run folder as the user knows it: relative to `label_root`, or its own name when
     it is that folder (one run folder given)."""
     path = Path(path).resolve()
+    if root is None:
+        return str(path)
     if path == root:
         return path.name
     return str(path.relative_to(root)) if root in path.parents else str(path)

@@ -454,47 +454,35 @@ def last_line(path: Path) -> str:
 
 
 def auto_workers(jobs: list[list[Planned]], cores: int, threads: int | None) -> int:
-    """`--workers auto`: one training per core (per --threads cores), no more than there
-    are jobs or than fit in memory together; one where a job trains on a GPU, as several
-    processes sharing one were not measured. On the 2-core machine two 1-thread trainings
-    gave ~1.1-1.2x the steps/s of one with both threads (docs/speed.md)."""
+    """`--workers auto`: up to one training per core (per --threads cores), no more than
+    there are jobs or than fit in memory together; one where a job trains on a GPU, as
+    several processes sharing one were not measured (docs/speed.md, "Trainings side by
+    side"). The configs are the user's own (--env, --config), so their envs may be made."""
     import torch
 
     from td3lab.config import from_dict
+    from td3lab.train.envs import make_env
     from td3lab.train.loop import resolve_device
-    from td3lab.train.memory import available_host, need
+    from td3lab.train.memory import PROCESS, available_host, need
 
     cpu = torch.device("cpu")
     largest = 0
-    dims: dict[str, tuple[int, int] | None] = {}
+    dims: dict[str, tuple[int, int]] = {}
     for job in jobs:
         cfg = from_dict(job[0].config)
         if resolve_device(cfg.device).type != "cpu":
             return 1
         if cfg.env_id not in dims:
-            dims[cfg.env_id] = _dims(cfg.env_id)
-        if dims[cfg.env_id] is not None:
-            one = need(cfg, *dims[cfg.env_id])
-            largest = max(largest, one.times(len(job)).host(cpu))
+            env = make_env(cfg.env_id)
+            dims[cfg.env_id] = (env.observation_space.shape[0], env.action_space.shape[0])
+            env.close()
+        one = need(cfg, *dims[cfg.env_id])
+        largest = max(largest, one.times(len(job)).host(cpu) + PROCESS)
     n = max(1, min(len(jobs), cores // (threads or 1)))
     room = available_host()
     if room is not None and largest:
         n = min(n, max(1, room // largest))
     return n
-
-
-def _dims(env_id: str) -> tuple[int, int] | None:
-    """Observation and action sizes of a registered environment; None for a `module:Env`
-    id, whose module only the training it belongs to may import."""
-    if ":" in env_id:
-        return None
-    from td3lab.train.envs import make_env
-
-    env = make_env(env_id)
-    try:
-        return env.observation_space.shape[0], env.action_space.shape[0]
-    finally:
-        env.close()
 
 
 def threads_per_run(args: argparse.Namespace, cores: int, workers: int) -> int:

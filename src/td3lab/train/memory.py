@@ -24,6 +24,10 @@ FLOAT_BYTES = 4
 PARAM_COPIES = 6
 # Room for what is not counted one by one (compiled graphs, allocator slack).
 MARGIN = 256 * 2**20
+# What a training process holds besides its buffer, networks and batches (Python, torch,
+# gymnasium, compiled kernels), for counting several processes at once: sized from their
+# measured peak memory (docs/speed.md, "Trainings side by side").
+PROCESS = 512 * 2**20
 
 
 def mlp_parameters(inputs: int, hidden: list[int], outputs: int, batch_norm: bool) -> int:
