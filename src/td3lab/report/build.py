@@ -250,7 +250,9 @@ def _at_a_glance(
             f"eval return, last {EVAL_LAST}: mean [95% CI]",
             f"train return, last {TRAIN_LAST}",
         ]
-        header += [] if t is None else [f"seeds reaching {t:g}"]
+        # Reaching is of the training mean (as gymnasium defines solved), not of one
+        # evaluation: a run whose evaluations touch the threshold may not count.
+        header += [] if t is None else [f"seeds reaching {t:g} ({TRAIN_LAST}-episode train mean)"]
         header += ["paper's Table 2 reward"] if paper else []
         rows = []
         for gm, ag in ranked:
