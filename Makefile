@@ -14,9 +14,8 @@ ENV ?= BipedalWalker-v3
 STEPS ?= 1000000
 OUT ?= runs/paper
 # Trainings at a time, each with cores / WORKERS threads; auto: up to one training per
-# core, as many as fit in memory (one on a GPU; docs/speed.md). On the 2-core machine two at once (one
-# thread each) gave ~1.1-1.2x the steps/s of one with both threads; with two threads each
-# they ran ~10x slower.
+# core, as many as fit in memory, one on a GPU (measured: docs/speed.md, "Trainings side by
+# side").
 WORKERS ?= auto
 # auto: a preset's seeds train as one population where that is faster (a GPU, AMX);
 # on: always; off: one training per run (README, "Populations").

@@ -191,7 +191,7 @@ def build_report(
     for name, data in images.items():
         atomic_write_bytes(out / name, data)
         written.append(out / name)
-    summary = write_summary(out, a.metrics, paths, root, a.thresholds)
+    summary = write_summary(out, a.metrics, root, a.thresholds)
     md, page = out / "report.md", out / "report.html"
     atomic_write_text(md, doc.markdown())
     atomic_write_text(page, doc.html(images))

@@ -91,11 +91,7 @@ def collapses(curve: np.ndarray, depth: float) -> int:
 
 
 def write_summary(
-    out: Path,
-    metrics: list[GroupMetrics],
-    paths: list[Path],
-    root: Path | None,
-    thresholds: dict[str, Any],
+    out: Path, metrics: list[GroupMetrics], root: Path | None, thresholds: dict[str, Any]
 ) -> list[Path]:
     """summary.csv and summary.json into `out`, each atomically; their paths."""
     rows = [
@@ -111,7 +107,7 @@ def write_summary(
     document = {
         "generated": date.today().isoformat(),
         "runs": rows,
-        "commands": sweep_commands(paths, metrics),
+        "commands": sweep_commands(metrics),
         "machines": sorted({json.dumps(_machine(r), sort_keys=True) for r in rows}, key=str),
         "total_wall_time_s": total_wall_time(metrics),
         "torch_versions": _distinct(rows, "torch_version"),
@@ -141,17 +137,11 @@ def total_wall_time(metrics: list[GroupMetrics]) -> float | None:
     return total if seen else None
 
 
-def sweep_commands(paths: list[Path], metrics: list[GroupMetrics]) -> list[str]:
-    """The compare commands of every sweep folder involved: each PATH and each run's
-    parent (the --out it was trained into), each folder once."""
-    folders = [Path(p) for p in paths] + [m.run.path.parent for gm in metrics for m in gm.runs]
-    seen: set[Path] = set()
-    lines = []
-    for folder in folders:
-        if folder.resolve() not in seen:
-            seen.add(folder.resolve())
-            lines += commands(folder)
-    return lines
+def sweep_commands(metrics: list[GroupMetrics]) -> list[str]:
+    """The compare commands that trained these runs: those of each run's parent folder (the
+    --out `compare` trains its runs into), each folder once."""
+    folders = dict.fromkeys(m.run.path.resolve().parent for gm in metrics for m in gm.runs)
+    return [line for folder in folders for line in commands(folder)]
 
 
 def commands(root: Path) -> list[str]:

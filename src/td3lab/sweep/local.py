@@ -15,7 +15,6 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from td3lab.errors import UsageError
 from td3lab.runfolder import layout
 from td3lab.sweep.plan import (
     Planned,
@@ -47,22 +46,14 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is None:
         args.workers = 1
     cores = cpu_cores()
-    auto = args.workers == "auto"
-    if auto:
-        if args.threads is not None and args.threads > cores:
-            raise UsageError(
-                f"--threads {args.threads} exceeds the {cores} CPU core(s) this process may use"
-            )
-        args.workers = 1  # until the jobs are known; --threads is checked with it
-    threads_per_run(args, cores, args.workers)  # refuse an impossible split before planning
+    threads_per_run(args, cores, 1)  # refuse an impossible split before planning
     every = progress_every(args)
     runs = plan(args)
     out = Path(args.out)
     todo = [p for p in runs if p.state != "finished"]
     jobs = populations(todo, args)
-    if auto:
-        args.workers = auto_workers(jobs, cores, args.threads)
-    workers = max(1, min(args.workers, len(jobs)))
+    wanted = auto_workers(jobs, cores, args.threads) if args.workers == "auto" else args.workers
+    workers = max(1, min(wanted, len(jobs)))
     threads = threads_per_run(args, cores, workers)
     plan_text = f"{workers} worker(s) × {threads} thread(s) on {cores} core(s)"
     print(f"{plan_line(runs, out)}; {plan_text if todo else 'nothing to run'}", flush=True)

@@ -5,6 +5,7 @@ import this module and never each other."""
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -340,19 +341,29 @@ def _fits(cfg: Any, size: int, cap: int | None, local: bool) -> int:
     refusing what does not fit there)."""
     if not local:
         return cap or size
-    from td3lab.train.envs import make_env
     from td3lab.train.loop import resolve_device
     from td3lab.train.memory import check_fits, max_population
 
-    env = make_env(cfg.env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    env.close()
+    obs_dim, act_dim = env_dims(cfg.env_id)
     device = resolve_device(cfg.device)
     if cap is not None:
         check_fits(cfg, obs_dim, act_dim, device, agents=min(cap, size))
         return cap
     fits = max_population(cfg, obs_dim, act_dim, device)
     return max(1, fits) if fits is not None else size
+
+
+@functools.cache
+def env_dims(env_id: str) -> tuple[int, int]:
+    """Observation and action sizes of the user's own environment (--env, --config), made
+    once per process however many plans ask."""
+    from td3lab.train.envs import make_env
+
+    env = make_env(env_id)
+    try:
+        return env.observation_space.shape[0], env.action_space.shape[0]
+    finally:
+        env.close()
 
 
 def population_line(jobs: list[list[Planned]]) -> str:
@@ -461,22 +472,16 @@ def auto_workers(jobs: list[list[Planned]], cores: int, threads: int | None) -> 
     import torch
 
     from td3lab.config import from_dict
-    from td3lab.train.envs import make_env
     from td3lab.train.loop import resolve_device
     from td3lab.train.memory import PROCESS, available_host, need
 
     cpu = torch.device("cpu")
     largest = 0
-    dims: dict[str, tuple[int, int]] = {}
     for job in jobs:
         cfg = from_dict(job[0].config)
         if resolve_device(cfg.device).type != "cpu":
             return 1
-        if cfg.env_id not in dims:
-            env = make_env(cfg.env_id)
-            dims[cfg.env_id] = (env.observation_space.shape[0], env.action_space.shape[0])
-            env.close()
-        one = need(cfg, *dims[cfg.env_id])
+        one = need(cfg, *env_dims(cfg.env_id))
         largest = max(largest, one.times(len(job)).host(cpu) + PROCESS)
     n = max(1, min(len(jobs), cores // (threads or 1)))
     room = available_host()
@@ -486,10 +491,12 @@ def auto_workers(jobs: list[list[Planned]], cores: int, threads: int | None) -> 
 
 
 def threads_per_run(args: argparse.Namespace, cores: int, workers: int) -> int:
-    """Threads per training: --threads, else the cores split among the workers that run."""
-    if args.workers < 1:
+    """Threads per training: --threads, else the cores split among the workers that run.
+    `--workers auto` asks for no more workers than --threads leaves cores for."""
+    auto = args.workers == "auto"
+    if not auto and args.workers < 1:
         raise UsageError("--workers must be at least 1")
-    if args.workers > cores:
+    if not auto and args.workers > cores:
         raise UsageError(
             f"--workers {args.workers} exceeds the {cores} CPU core(s) this process may use"
         )
@@ -497,10 +504,15 @@ def threads_per_run(args: argparse.Namespace, cores: int, workers: int) -> int:
         return max(1, cores // workers)
     if args.threads < 1:
         raise UsageError("--threads must be at least 1")
-    if args.workers * args.threads > cores:
+    if (1 if auto else args.workers) * args.threads > cores:
+        asked = (
+            f"--threads {args.threads}"
+            if auto
+            else (f"--workers {args.workers} × --threads {args.threads}")
+        )
         raise UsageError(
-            f"--workers {args.workers} × --threads {args.threads} exceeds the {cores} CPU "
-            "core(s); oversubscribed trainings run many times slower"
+            f"{asked} exceeds the {cores} CPU core(s); oversubscribed trainings run many "
+            "times slower"
         )
     return args.threads
 
