@@ -42,6 +42,8 @@ FAKE_TRAIN = textwrap.dedent(
         call = {"argv": sys.argv[1:], "omp": os.environ.get("OMP_NUM_THREADS")}
         f.write(json.dumps(call) + "\\n")
     runs = []
+    if a.resume and os.environ.get("FAKE_REFUSE"):
+        sys.exit("td3lab train: refused to resume: " + os.environ["FAKE_REFUSE"])
     if a.resume:
         for folder in a.resume:
             out = Path(folder)
@@ -82,6 +84,7 @@ def fake(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("FAKE_LOG", str(log))
     monkeypatch.delenv("FAKE_FAIL", raising=False)
     monkeypatch.delenv("FAKE_STOP", raising=False)
+    monkeypatch.delenv("FAKE_REFUSE", raising=False)
     return log
 
 
@@ -237,6 +240,22 @@ def test_run_stopped_by_a_signal_is_not_a_failure(
     printed = capsys.readouterr().out
     assert printed.count("stopped by a signal at 0/3,000 steps") == 2
     assert "2 stopped, 0 failed" in printed and "rerun the same command" in printed
+
+
+def test_failed_resume_of_a_stopped_run_is_a_failure_not_a_stop(
+    fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    # run.json still says "interrupted" from the first stop: the failed resume is not one.
+    monkeypatch.setenv("FAKE_STOP", "ddpg")
+    assert run_compare(tmp_path / "cmp") == 1
+    capsys.readouterr()
+    monkeypatch.delenv("FAKE_STOP")
+    monkeypatch.setenv("FAKE_REFUSE", "damaged checkpoint")
+    assert run_compare(tmp_path / "cmp") == 1
+    printed = capsys.readouterr().out
+    assert printed.count("FAILED (exit 1, interrupted, 0/3,000 steps)") == 2, printed
+    assert "refused to resume: damaged checkpoint" in printed
+    assert "0 stopped, 2 failed" in printed and "stopped by a signal" not in printed
 
 
 @pytest.mark.parametrize(

@@ -397,6 +397,8 @@ def test_sweep_on_two_nodes_survives_ctrl_c_and_killed_tasks(cluster: Cluster, t
         stop.set()
         thread.join(timeout=10)
     print(r.stdout, r.stderr)  # shown when the test fails
+    for log in sorted((out / "logs").glob("*.log")):
+        print(f"--- {log.name}\n{log.read_text()[-3000:]}")
     assert not errors, errors
     assert r.returncode == 0, r.stdout + r.stderr
     assert set(killed) == set(victims), (killed, r.stdout)

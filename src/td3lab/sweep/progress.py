@@ -142,6 +142,12 @@ def projection_line(done: int, total: int, rate: float) -> str:
     )
 
 
+def _stop_exit(exit_text: str) -> bool:
+    """Whether a training ended the way a stop ends it: its exit on SIGINT or SIGTERM, a
+    signal, or a cancelled Ray task."""
+    return exit_text in ("exit 130", "exit 143", "cancelled") or exit_text.startswith("exit -")
+
+
 class Tally:
     """What became of each run: one line as each ends, then the summary and exit status."""
 
@@ -185,8 +191,9 @@ class Tally:
         if ok and status.get("status") == "finished":
             self.results["finished"].append(p)
             self.report(p, f"finished ({_steps(p)} steps) in {elapsed}{suffix}")
-        elif status.get("status") == "interrupted":
-            # Stopped by a signal after a checkpoint: the next compare resumes it.
+        elif status.get("status") == "interrupted" and _stop_exit(exit_text):
+            # Stopped by a signal after a checkpoint: the next compare resumes it. A run.json
+            # left "interrupted" by an earlier stop says nothing of an attempt that failed.
             self.results["stopped"].append(p)
             self.report(p, f"stopped by a signal at {_steps(p)} steps after {elapsed}{suffix}")
         else:
