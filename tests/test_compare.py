@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 import struct
@@ -179,12 +180,38 @@ def test_runs_train_seed_by_seed(
 ) -> None:
     """Every preset's seed 0 before any seed 1: a comparison stopped part-way still has
     every preset to compare (`auto` where populations do not pay, as on a CPU without
-    bfloat16 units)."""
+    bfloat16 units). Within a seed the dearer preset starts first: td3's two critics."""
     monkeypatch.setattr(compare, "population_pays", lambda cfg: False)
     assert run_compare(tmp_path / "cmp", "--workers", "1", population=population) == 0
     order = [(c["argv"][c["argv"].index("--algo") + 1], c["argv"][c["argv"].index("--seed") + 1])
              for c in calls(fake)]  # fmt: skip
-    assert order == [("ddpg", "0"), ("td3", "0"), ("ddpg", "1"), ("td3", "1")]
+    assert order == [("td3", "0"), ("ddpg", "0"), ("td3", "1"), ("ddpg", "1")]
+
+
+def test_within_a_seed_the_most_work_left_starts_first(tmp_path: Path) -> None:
+    """The slowest trainings start early, so that the sweep does not end with one long run
+    beside idle workers; a run nearly done goes after a fresh one of a cheaper preset."""
+    args = argparse.Namespace(
+        algos="ddpg,td3-3c,td3-new-layers", seeds="0,1", grid=[], sets=[], env_id="Pendulum-v1",
+        out=str(tmp_path / "cmp"), total_steps=3000, config=None, device=None,
+        population="off", max_population=None,
+    )  # fmt: skip
+    runs = compare.plan(args)
+    cost = {p.algo: compare.step_cost(p) for p in runs}
+    assert cost["td3-new-layers"] > cost["td3-3c"] > cost["ddpg"]
+    names = lambda jobs: [job[0].folder.name for job in jobs]  # noqa: E731
+    assert names(compare.populations(runs, args)) == [
+        "td3-new-layers__seed0", "td3-3c__seed0", "ddpg__seed0",
+        "td3-new-layers__seed1", "td3-3c__seed1", "ddpg__seed1",
+    ]  # fmt: skip
+    ckpts = layout.checkpoint_dir(tmp_path / "cmp" / "td3-new-layers__seed1")
+    ckpts.mkdir(parents=True)
+    (ckpts / layout.checkpoint_name(2900)).write_bytes(b"")
+    assert names(compare.populations(runs, args))[3:] == [
+        "td3-3c__seed1",
+        "ddpg__seed1",
+        "td3-new-layers__seed1",
+    ]
 
 
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:
@@ -375,7 +402,7 @@ def test_populations_group_the_runs_that_share_a_shape(fake: Path, tmp_path: Pat
     assert "populations: 2 job(s) of 2, 2 run(s)" in printed
     jobs = [c["argv"] for c in calls(fake)]
     assert len(jobs) == 2
-    for algo, argv in zip(("ddpg", "td3"), jobs, strict=True):
+    for algo, argv in zip(("td3", "ddpg"), jobs, strict=True):  # the dearer one first
         folders = [str(out / f"{algo}__seed{s}") for s in (0, 1)]
         assert argv[: 1 + len(folders)] == ["--resume", *folders]
         for seed, folder in enumerate(folders):

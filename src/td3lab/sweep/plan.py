@@ -265,7 +265,7 @@ def populations(
     if cap is not None and cap < 1:
         raise UsageError("--max-population must be at least 1")
     if mode == "off" or not todo:
-        return [[p] for p in todo]
+        return longest_first([[p] for p in todo], todo)
     groups: dict[str, list[Planned]] = {}
     for p in todo:
         groups.setdefault(population_key(p.config), []).append(p)
@@ -287,7 +287,40 @@ def populations(
             end = start + size + (i < extra)
             jobs.append(fresh[start:end])
             start = end
-    return sorted(jobs, key=lambda job: todo.index(job[0]))  # `plan`'s order
+    return longest_first(jobs, todo)
+
+
+def longest_first(jobs: list[list[Planned]], todo: list[Planned]) -> list[list[Planned]]:
+    """Seed by seed as `plan` orders the runs, and within a seed the job with the most work
+    left first: the slowest trainings start early instead of running alone at the end of
+    the sweep beside idle workers (a population's seed is its first member's)."""
+    rank: dict[int, int] = {}
+    for p in todo:
+        rank.setdefault(p.seed, len(rank))
+
+    def key(job: list[Planned]) -> tuple[int, float, int]:
+        work = sum(max(0, p.total_steps - layout.resume_step(p.folder)) * step_cost(p) for p in job)
+        return rank[job[0].seed], -work, todo.index(job[0])
+
+    return sorted(jobs, key=key)
+
+
+def step_cost(p: Planned) -> float:
+    """Multiply-adds of one environment step's update, counted from the network sizes: it
+    orders the dear presets as their measured speeds do (docs/speed.md). Each critic update
+    runs the target actor, every target critic, and every critic forward and backward;
+    every `policy_delay` updates the actor goes forward and backward through a critic."""
+    from td3lab.config import from_dict
+    from td3lab.train.memory import mlp_parameters
+
+    cfg = from_dict(p.config)
+    obs, act = env_dims(cfg.env_id)
+    net = cfg.network
+    actor = mlp_parameters(obs, net.hidden, act, net.batch_norm)
+    critic = mlp_parameters(obs + act, net.hidden, 1, net.batch_norm)
+    critic_update = actor + 4 * cfg.n_critics * critic
+    actor_update = 3 * (actor + critic) / cfg.policy_delay
+    return cfg.batch_size * (critic_update + actor_update)
 
 
 def _started(group: list[Planned]) -> tuple[list[Planned], list[list[Planned]]]:
