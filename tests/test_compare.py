@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from td3lab.cli import main
-from td3lab.config import resolve
+from td3lab.config import from_dict, resolve
+from td3lab.errors import UsageError
 from td3lab.report.runs import group_runs, load_run
 from td3lab.runfolder import layout
 from td3lab.sweep import plan as compare
@@ -188,7 +189,9 @@ def test_runs_train_seed_by_seed(
     assert order == [("td3", "0"), ("ddpg", "0"), ("td3", "1"), ("ddpg", "1")]
 
 
-def test_within_a_seed_the_most_work_left_starts_first(tmp_path: Path) -> None:
+def test_within_a_seed_the_most_work_left_starts_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The slowest trainings start early, so that the sweep does not end with one long run
     beside idle workers; a run nearly done goes after a fresh one of a cheaper preset."""
     args = argparse.Namespace(
@@ -197,7 +200,7 @@ def test_within_a_seed_the_most_work_left_starts_first(tmp_path: Path) -> None:
         population="off", max_population=None,
     )  # fmt: skip
     runs = compare.plan(args)
-    cost = {p.algo: compare.step_cost(p) for p in runs}
+    cost = {p.algo: compare.step_cost(from_dict(p.config), 3, 1) for p in runs}
     assert cost["td3-new-layers"] > cost["td3-3c"] > cost["ddpg"]
     names = lambda jobs: [job[0].folder.name for job in jobs]  # noqa: E731
     assert names(compare.populations(runs, args)) == [
@@ -212,6 +215,15 @@ def test_within_a_seed_the_most_work_left_starts_first(tmp_path: Path) -> None:
         "ddpg__seed1",
         "td3-new-layers__seed1",
     ]
+
+    # A Ray driver that cannot make the nodes' environment still orders by the layers.
+    def missing(env_id: str) -> tuple[int, int]:
+        raise UsageError(f"environment '{env_id}' needs a missing package")
+
+    monkeypatch.setattr(compare, "env_dims", missing)
+    assert names(compare.populations(runs, args))[:3] == [
+        "td3-new-layers__seed0", "td3-3c__seed0", "ddpg__seed0"
+    ]  # fmt: skip
 
 
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:

@@ -294,30 +294,41 @@ def longest_first(jobs: list[list[Planned]], todo: list[Planned]) -> list[list[P
     """Seed by seed as `plan` orders the runs, and within a seed the job with the most work
     left first: the slowest trainings start early instead of running alone at the end of
     the sweep beside idle workers (a population's seed is its first member's)."""
+    from td3lab.config import from_dict
+
     rank: dict[int, int] = {}
     for p in todo:
         rank.setdefault(p.seed, len(rank))
+    dims: dict[str, tuple[int, int]] = {}
+    for p in todo:
+        env_id = str(p.config.get("env_id"))
+        if env_id not in dims:
+            try:
+                dims[env_id] = env_dims(env_id)
+            except UsageError:  # a Ray driver need not have the nodes' environments
+                dims[env_id] = (0, 0)
+
+    def work(p: Planned) -> float:
+        cfg = from_dict(p.config)
+        left = max(0, p.total_steps - layout.resume_step(p.folder))
+        return left * step_cost(cfg, *dims[cfg.env_id])
 
     def key(job: list[Planned]) -> tuple[int, float, int]:
-        work = sum(max(0, p.total_steps - layout.resume_step(p.folder)) * step_cost(p) for p in job)
-        return rank[job[0].seed], -work, todo.index(job[0])
+        return rank[job[0].seed], -sum(work(p) for p in job), todo.index(job[0])
 
     return sorted(jobs, key=key)
 
 
-def step_cost(p: Planned) -> float:
+def step_cost(cfg: Any, obs_dim: int, act_dim: int) -> float:
     """Multiply-adds of one environment step's update, counted from the network sizes: it
     orders the dear presets as their measured speeds do (docs/speed.md). Each critic update
     runs the target actor, every target critic, and every critic forward and backward;
     every `policy_delay` updates the actor goes forward and backward through a critic."""
-    from td3lab.config import from_dict
     from td3lab.train.memory import mlp_parameters
 
-    cfg = from_dict(p.config)
-    obs, act = env_dims(cfg.env_id)
     net = cfg.network
-    actor = mlp_parameters(obs, net.hidden, act, net.batch_norm)
-    critic = mlp_parameters(obs + act, net.hidden, 1, net.batch_norm)
+    actor = mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm)
+    critic = mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm)
     critic_update = actor + 4 * cfg.n_critics * critic
     actor_update = 3 * (actor + critic) / cfg.policy_delay
     return cfg.batch_size * (critic_update + actor_update)
