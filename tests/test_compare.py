@@ -20,6 +20,7 @@ from td3lab.errors import UsageError
 from td3lab.report.runs import group_runs, load_run
 from td3lab.runfolder import layout
 from td3lab.sweep import plan as compare
+from td3lab.sweep.progress import Tally
 
 # A stand-in for `td3lab train` that writes config.json and run.json the way the trainer
 # does, records how it was called, and fails on request: the scheduling tests then take
@@ -216,14 +217,16 @@ def test_within_a_seed_the_most_work_left_starts_first(
         "td3-new-layers__seed1",
     ]
 
-    # A Ray driver that cannot make the nodes' environment still orders by the layers.
-    def missing(env_id: str) -> tuple[int, int]:
-        raise UsageError(f"environment '{env_id}' needs a missing package")
+    # A Ray driver makes no environment, and one that fails to be made refuses nothing:
+    # both order by the layers alone.
+    def broken(env_id: str) -> tuple[int, int]:
+        raise RuntimeError(f"{env_id}: the simulator did not start")
 
-    monkeypatch.setattr(compare, "env_dims", missing)
-    assert names(compare.populations(runs, args))[:3] == [
-        "td3-new-layers__seed0", "td3-3c__seed0", "ddpg__seed0"
-    ]  # fmt: skip
+    monkeypatch.setattr(compare, "env_dims", broken)
+    for local in (True, False):
+        assert names(compare.populations(runs, args, local=local))[:3] == [
+            "td3-new-layers__seed0", "td3-3c__seed0", "ddpg__seed0"
+        ]  # fmt: skip
 
 
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:
@@ -279,6 +282,27 @@ def test_run_stopped_by_a_signal_is_not_a_failure(
     printed = capsys.readouterr().out
     assert printed.count("stopped by a signal at 0/3,000 steps") == 2
     assert "2 stopped, 0 failed" in printed and "rerun the same command" in printed
+
+
+@pytest.mark.parametrize(
+    "exit_text, verdict",
+    [("exit 130", "stopped"), ("exit 143", "stopped"), ("exit -15", "stopped"),
+     ("cancelled", "stopped"), ("exit -9", "failed"), ("exit -11", "failed"),
+     ("exit 1", "failed"), ("task failed", "failed"), ("lost", "failed")],
+)  # fmt: skip
+def test_an_interrupted_run_json_is_a_stop_only_after_a_stopping_exit(
+    tmp_path: Path, exit_text: str, verdict: str
+) -> None:
+    """SIGINT/SIGTERM (the training's own exit, or death by them) and a Ray cancel stop a
+    run; a SIGKILL, a crash or an error fails it, whatever an earlier stop left in run.json."""
+    folder = tmp_path / "td3__seed0"
+    folder.mkdir()
+    (folder / "run.json").write_text(json.dumps({"status": "interrupted", "steps_done": 500}))
+    p = compare.Planned("td3", 0, [], folder, {"total_steps": 1000})
+    tally = Tally([p], tmp_path)
+    tally.say = lambda text: None
+    tally.ended(p, False, "1 s", "the last line of the log", exit_text)
+    assert tally.results[verdict] == [p]
 
 
 def test_failed_resume_of_a_stopped_run_is_a_failure_not_a_stop(
@@ -474,7 +498,6 @@ def test_a_population_that_does_not_fit_is_refused_before_anything_starts(
     import torch
 
     from td3lab.config import resolve
-    from td3lab.errors import UsageError
     from td3lab.train import memory
 
     monkeypatch.setattr(memory, "available_host", lambda: 2 * 2**30)  # 2 GiB

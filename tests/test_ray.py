@@ -455,6 +455,43 @@ def test_sweep_on_two_nodes_survives_ctrl_c_and_killed_tasks(cluster: Cluster, t
     assert r.returncode == 0 and "0 trained, 4 skipped" in r.stdout, r.stdout + r.stderr
 
 
+def test_a_training_killed_with_no_retry_left_is_judged_by_its_signal(
+    cluster: Cluster, tmp_path
+) -> None:
+    """With --max-retries 0, a training SIGTERMed from outside is stopped (it checkpoints, and
+    the next compare resumes it) and a SIGKILLed one failed, as with the local backend."""
+    out = tmp_path / "noretry"
+    cmd = compare_cmd(out, "--backend", "ray", "--address", cluster.address,
+                      "--transfer", "stream", "--max-retries", "0")  # fmt: skip
+    cmd[cmd.index("ddpg,td3")] = "td3"
+    victims = {"td3__seed0": signal.SIGTERM, "td3__seed1": signal.SIGKILL}
+    killed: set[str] = set()
+
+    def killer(stop: threading.Event) -> None:
+        while not stop.is_set() and len(killed) < len(victims):
+            for run, signum in victims.items():
+                procs = _train_processes(cluster.tmp, run)
+                if run not in killed and _newest_checkpoint(out / run) >= 1000 and procs:
+                    os.kill(procs[0][0], signum)
+                    killed.add(run)
+            time.sleep(0.05)
+
+    stop = threading.Event()
+    thread = threading.Thread(target=killer, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=cluster.env)
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    assert killed == set(victims), r.stdout + r.stderr
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert re.search(r"^\[\d/2\] td3 seed 0: stopped by a signal at [\d,]+/4,000", r.stdout, re.M)
+    assert re.search(r"^\[\d/2\] td3 seed 1: FAILED \(exit -9, .*SIGKILL", r.stdout, re.M)
+    assert "0 trained, 0 skipped (already finished), 1 stopped, 1 failed" in r.stdout, r.stdout
+    assert '"interrupted"' in (out / "td3__seed0" / "run.json").read_text()
+
+
 def test_shared_out_trains_in_place_one_run_at_a_time(cluster: Cluster, tmp_path) -> None:
     """Where the nodes see --out (here: one machine), --transfer shared writes in place;
     --max-concurrent 1 runs one task at a time although the cluster has room for two."""

@@ -5,6 +5,7 @@ import this module and never each other."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import math
@@ -265,7 +266,7 @@ def populations(
     if cap is not None and cap < 1:
         raise UsageError("--max-population must be at least 1")
     if mode == "off" or not todo:
-        return longest_first([[p] for p in todo], todo)
+        return longest_first([[p] for p in todo], todo, local)
     groups: dict[str, list[Planned]] = {}
     for p in todo:
         groups.setdefault(population_key(p.config), []).append(p)
@@ -287,13 +288,17 @@ def populations(
             end = start + size + (i < extra)
             jobs.append(fresh[start:end])
             start = end
-    return longest_first(jobs, todo)
+    return longest_first(jobs, todo, local)
 
 
-def longest_first(jobs: list[list[Planned]], todo: list[Planned]) -> list[list[Planned]]:
+def longest_first(
+    jobs: list[list[Planned]], todo: list[Planned], local: bool = True
+) -> list[list[Planned]]:
     """Seed by seed as `plan` orders the runs, and within a seed the job with the most work
     left first: the slowest trainings start early instead of running alone at the end of
-    the sweep beside idle workers (a population's seed is its first member's)."""
+    the sweep beside idle workers (a population's seed is its first member's). `local`:
+    the environments' sizes count too; a Ray driver, which need not have the nodes'
+    environments, counts the hidden layers alone."""
     from td3lab.config import from_dict
 
     rank: dict[int, int] = {}
@@ -303,10 +308,12 @@ def longest_first(jobs: list[list[Planned]], todo: list[Planned]) -> list[list[P
     for p in todo:
         env_id = str(p.config.get("env_id"))
         if env_id not in dims:
-            try:
-                dims[env_id] = env_dims(env_id)
-            except UsageError:  # a Ray driver need not have the nodes' environments
-                dims[env_id] = (0, 0)
+            dims[env_id] = (0, 0)
+            if local:
+                # An order is no reason to refuse a sweep: a training reports a broken
+                # environment itself.
+                with contextlib.suppress(Exception):
+                    dims[env_id] = env_dims(env_id)
 
     def work(p: Planned) -> float:
         cfg = from_dict(p.config)

@@ -142,10 +142,10 @@ def projection_line(done: int, total: int, rate: float) -> str:
     )
 
 
-def _stop_exit(exit_text: str) -> bool:
-    """Whether a training ended the way a stop ends it: its exit on SIGINT or SIGTERM, a
-    signal, or a cancelled Ray task."""
-    return exit_text in ("exit 130", "exit 143", "cancelled") or exit_text.startswith("exit -")
+# How a training ends when it is stopped: its own exit on SIGINT or SIGTERM, death by one
+# of them before its handler is set, or a cancelled Ray task. A SIGKILL (the OOM killer) or
+# a crash is no stop, though the run.json of an earlier stop may still say "interrupted".
+STOP_EXITS = ("exit 130", "exit 143", "exit -2", "exit -15", "cancelled")
 
 
 class Tally:
@@ -153,7 +153,6 @@ class Tally:
 
     def __init__(self, runs: list[Planned], out: Path) -> None:
         self.total = len(runs)
-        self.out = out
         self.out = out
         self.done = 0
         self.results: dict[str, list[Planned]] = {
@@ -191,7 +190,7 @@ class Tally:
         if ok and status.get("status") == "finished":
             self.results["finished"].append(p)
             self.report(p, f"finished ({_steps(p)} steps) in {elapsed}{suffix}")
-        elif status.get("status") == "interrupted" and _stop_exit(exit_text):
+        elif status.get("status") == "interrupted" and exit_text in STOP_EXITS:
             # Stopped by a signal after a checkpoint: the next compare resumes it. A run.json
             # left "interrupted" by an earlier stop says nothing of an attempt that failed.
             self.results["stopped"].append(p)

@@ -83,7 +83,15 @@ DEFAULT_RETRIES = 3
 
 
 class TrainingDied(Exception):
-    """The training subprocess was killed (a signal, the OOM killer): Ray retries the task."""
+    """The training subprocess was killed (a signal, the OOM killer): Ray retries the task.
+    Its return code travels with it (as an argument, so that it survives pickling)."""
+
+    def __init__(self, message: str, returncode: int) -> None:
+        super().__init__(message, returncode)
+        self.message, self.returncode = message, returncode
+
+    def __str__(self) -> str:
+        return self.message
 
 
 # ---------------------------------------------------------------------------------- hub
@@ -377,7 +385,7 @@ class Attempt:
         if cancelled:
             raise KeyboardInterrupt
         if died:
-            raise TrainingDied(f"{self.name} on {self.node}: {died}")
+            raise TrainingDied(f"{self.name} on {self.node}: {died}", rc)
         return {"returncode": rc, "node": self.node}
 
     def _stop_child(self) -> None:
@@ -848,10 +856,13 @@ class Sweep:
             except ray.exceptions.RayTaskError as e:
                 cause = getattr(e, "cause", None) or e
                 text = str(cause).strip().splitlines()
+                # Retries spent on a training that died: its own exit says whether a signal
+                # stopped it, as the local backend's does.
+                rc = getattr(cause, "returncode", None) if isinstance(cause, TrainingDied) else None
                 st.outcome = (
                     False,
                     text[-1] if text else type(cause).__name__,
-                    "task failed",
+                    f"exit {rc}" if isinstance(rc, int) else "task failed",
                 )
             except ray.exceptions.RayError as e:
                 text = str(e).strip().splitlines()
