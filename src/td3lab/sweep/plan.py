@@ -292,7 +292,7 @@ def populations(
 
 
 def longest_first(
-    jobs: list[list[Planned]], todo: list[Planned], local: bool = True
+    jobs: list[list[Planned]], todo: list[Planned], local: bool
 ) -> list[list[Planned]]:
     """Seed by seed as `plan` orders the runs, and within a seed the job with the most work
     left first: the slowest trainings start early instead of running alone at the end of
@@ -305,18 +305,16 @@ def longest_first(
     for p in todo:
         rank.setdefault(p.seed, len(rank))
     dims: dict[str, tuple[int, int]] = {}
-    for p in todo:
-        env_id = str(p.config.get("env_id"))
-        if env_id not in dims:
-            dims[env_id] = (0, 0)
+
+    def work(p: Planned) -> float:
+        cfg = from_dict(p.config)
+        if cfg.env_id not in dims:
+            dims[cfg.env_id] = (0, 0)
             if local:
                 # An order is no reason to refuse a sweep: a training reports a broken
                 # environment itself.
                 with contextlib.suppress(Exception):
-                    dims[env_id] = env_dims(env_id)
-
-    def work(p: Planned) -> float:
-        cfg = from_dict(p.config)
+                    dims[cfg.env_id] = env_dims(cfg.env_id)
         left = max(0, p.total_steps - layout.resume_step(p.folder))
         return left * step_cost(cfg, *dims[cfg.env_id])
 
@@ -331,11 +329,9 @@ def step_cost(cfg: Any, obs_dim: int, act_dim: int) -> float:
     orders the dear presets as their measured speeds do (docs/speed.md). Each critic update
     runs the target actor, every target critic, and every critic forward and backward;
     every `policy_delay` updates the actor goes forward and backward through a critic."""
-    from td3lab.train.memory import mlp_parameters
+    from td3lab.train.memory import network_parameters
 
-    net = cfg.network
-    actor = mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm)
-    critic = mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm)
+    actor, critic = network_parameters(cfg, obs_dim, act_dim)
     critic_update = actor + 4 * cfg.n_critics * critic
     actor_update = 3 * (actor + critic) / cfg.policy_delay
     return cfg.batch_size * (critic_update + actor_update)

@@ -36,6 +36,15 @@ def mlp_parameters(inputs: int, hidden: list[int], outputs: int, batch_norm: boo
     return weights + (4 * sum(hidden) if batch_norm else 0)
 
 
+def network_parameters(cfg: Config, obs_dim: int, act_dim: int) -> tuple[int, int]:
+    """Parameters of the actor and of one critic."""
+    net = cfg.network
+    return (
+        mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm),
+        mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm),
+    )
+
+
 @dataclass
 class Need:
     """Bytes a run needs, by part."""
@@ -67,9 +76,8 @@ class Need:
 
 def need(cfg: Config, obs_dim: int, act_dim: int, buffer: bool = True) -> Need:
     net = cfg.network
-    params = mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm) + cfg.n_critics * (
-        mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm)
-    )
+    actor, critic = network_parameters(cfg, obs_dim, act_dim)
+    params = actor + cfg.n_critics * critic
     row = 2 * obs_dim + act_dim + 2  # obs, next_obs, action, reward, terminated
     # Forward and backward activations of the actor and of every critic and its target.
     activations = cfg.batch_size * sum(net.hidden) * (1 + 2 * cfg.n_critics) * 4
