@@ -229,6 +229,40 @@ def test_within_a_seed_the_most_work_left_starts_first(
         ]  # fmt: skip
 
 
+def test_a_dry_run_lists_the_runs_in_the_order_they_start(
+    fake: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "cmp"
+    assert run_compare(out, "--dry-run") == 0
+    listed = re.findall(r"^  (\d+)\. (\S+ seed \d): new -> ", capsys.readouterr().out, re.M)
+    assert not out.exists() and not calls(fake)  # a dry run starts and writes nothing
+    assert run_compare(out, "--workers", "1") == 0
+    started = [f"{c['argv'][c['argv'].index('--algo') + 1]} seed "
+               f"{c['argv'][c['argv'].index('--seed') + 1]}" for c in calls(fake)]  # fmt: skip
+    assert listed == [(str(i), label) for i, label in enumerate(started, 1)]
+
+    status_file = out / "td3__seed1" / "run.json"
+    status = json.loads(status_file.read_text())
+    status.update(status="interrupted", steps_done=1300)
+    status_file.write_text(json.dumps(status))
+    for ckpt in layout.list_checkpoints(layout.checkpoint_dir(out / "td3__seed1")):
+        ckpt.unlink()
+    ckpts = layout.checkpoint_dir(out / "td3__seed1")
+    ckpts.mkdir(parents=True, exist_ok=True)
+    (ckpts / layout.checkpoint_name(1200)).write_bytes(b"")
+    capsys.readouterr()
+    assert run_compare(out, "--dry-run") == 0
+    lines = capsys.readouterr().out.splitlines()[1:]
+    assert [line.split(":")[0].strip() for line in lines] == [
+        "ddpg seed 0", "td3 seed 0", "ddpg seed 1", "1. td3 seed 1"
+    ]  # fmt: skip
+    assert lines[0].endswith(f"finished -> {out / 'ddpg__seed0'}")
+    assert (
+        lines[3]
+        == f"  1. td3 seed 1: unfinished, resumes at 1,200/3,000 steps -> {out / 'td3__seed1'}"
+    )
+
+
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "cmp"
     assert run_compare(out) == 0

@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if any(len(job) > 1 for job in jobs):
         print(f"  {population_line(jobs)}", flush=True)
     if args.dry_run:
-        print_plan(runs)
+        print_plan(runs, jobs)
         return 0
 
     env = child_env(threads)

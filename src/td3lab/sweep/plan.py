@@ -204,10 +204,18 @@ def plan_line(runs: list[Planned], out: Path) -> str:
     )
 
 
-def print_plan(runs: list[Planned]) -> None:
-    """What --dry-run prints: each run, its state and its folder."""
+def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
+    """What --dry-run prints: the finished runs, then the jobs in the order they start,
+    each run with its state, its steps so far and its folder."""
     for p in runs:
-        print(f"  {p.label}: {p.state} -> {p.folder}")
+        if p.state == "finished":
+            print(f"  {p.label}: finished -> {p.folder}")
+    for i, job in enumerate(jobs, 1):
+        together = f" (population of {len(job)})" if len(job) > 1 else ""
+        for p in job:
+            done = layout.resume_step(p.folder) if p.state == "unfinished" else 0
+            steps = f", resumes at {done:,}/{p.total_steps:,} steps" if done else ""
+            print(f"  {i}. {p.label}: {p.state}{steps}{together} -> {p.folder}")
 
 
 def print_warnings(runs: list[Planned]) -> None:

@@ -661,7 +661,7 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run or not todo:
         print(f"{head}; " + (f"Ray: {per_run}" if todo else "nothing to run"), flush=True)
         if args.dry_run:
-            planning.print_plan(runs)
+            planning.print_plan(runs, jobs)
             return 0
         tally = Tally(runs, out)
         tally.skip_finished(runs)
