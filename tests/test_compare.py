@@ -245,8 +245,6 @@ def test_a_dry_run_lists_the_runs_in_the_order_they_start(
     status = json.loads(status_file.read_text())
     status.update(status="interrupted", steps_done=1300)
     status_file.write_text(json.dumps(status))
-    for ckpt in layout.list_checkpoints(layout.checkpoint_dir(out / "td3__seed1")):
-        ckpt.unlink()
     ckpts = layout.checkpoint_dir(out / "td3__seed1")
     ckpts.mkdir(parents=True, exist_ok=True)
     (ckpts / layout.checkpoint_name(1200)).write_bytes(b"")
