@@ -318,6 +318,27 @@ def test_long_group_labels_leave_the_plot_its_width(tmp_path: Path, monkeypatch)
     assert plot > 0.6 * whole
 
 
+def test_a_group_has_one_colour_in_every_figure(tmp_path: Path, monkeypatch) -> None:
+    """The critic-disagreement figure leaves out one-critic groups; the groups it draws
+    keep the colours the comparison figure gives them."""
+    from td3lab.report import figures
+
+    root = tmp_path / "runs"
+    for algo in ("ddpg", "td3-1c", "td3", "td3-3c"):
+        write_run(root / f"{algo}__seed0", algo, 0, ramp(0.0), alternating(50.0, 5.0, 10))
+    a = analyse([root])
+    drawn = []
+    monkeypatch.setattr(figures, "_png", lambda fig: drawn.append(fig) or b"")
+    figures.comparison_figure(a.metrics, 300.0, 200, "steps")
+    figures.disagreement_figure(a.metrics, 200)
+    compared, disagreement = ({ln.get_label().split(" (")[0]: ln.get_color()
+                               for ln in fig.axes[0].get_lines()} for fig in drawn)  # fmt: skip
+    assert {"ddpg", "td3-1c", "td3", "td3-3c"} <= compared.keys()
+    assert {"td3", "td3-3c"} == disagreement.keys()
+    assert all(disagreement[g] == compared[g] for g in disagreement)
+    assert len({compared[g] for g in ("ddpg", "td3-1c", "td3", "td3-3c")}) == 4
+
+
 def test_at_a_glance_before_any_evaluation(tmp_path: Path) -> None:
     write_run(tmp_path / "runs" / "ddpg__seed0", "ddpg", 0, ramp(0.0), np.zeros(0))
     md = build_report([tmp_path / "runs"], tmp_path / "report", reps=200).markdown.read_text()

@@ -299,11 +299,13 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
 def disagreement_figure(metrics: list[GroupMetrics], reps: int) -> bytes | None:
     """Std across critics of Q_i(s, a) on training batches, for groups with two or more
     critics; None when no group has them."""
-    many = [gm for gm in metrics if gm.group.n_critics > 1]
     fig = Figure(figsize=(9, 5))
     ax = fig.add_subplot()
     drawn = 0
-    for gm, color in zip(many, _colors(len(many)), strict=True):
+    # Each group keeps the colour it has in the comparison figures.
+    for gm, color in zip(metrics, _colors(len(metrics)), strict=True):
+        if gm.group.n_critics < 2:
+            continue
         pairs = [(m.run.train["step"], m.run.train["critic_disagreement"]) for m in gm.runs]
         x, ys = align_on_x([(x, y) for x, y in pairs if x.size])
         if x.size:
