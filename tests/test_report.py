@@ -339,6 +339,36 @@ def test_a_group_has_one_colour_in_every_figure(tmp_path: Path, monkeypatch) -> 
     assert len({compared[g] for g in ("ddpg", "td3-1c", "td3", "td3-3c")}) == 4
 
 
+def test_a_group_keeps_its_colour_across_the_environments_of_a_report(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Each environment has its own comparison figures, drawing only its groups; a group
+    has one colour in them and in the critic-disagreement figure, which draws them all."""
+    from td3lab.report import figures
+
+    root = tmp_path / "runs"
+    for algo, env in (
+        ("ddpg", "Pendulum-v1"),
+        ("td3", "Pendulum-v1"),
+        ("td3-3c", "BipedalWalker-v3"),
+    ):
+        write_run(root / f"{algo}-{env}__seed0", algo, 0, ramp(0.0), alternating(50.0, 5.0, 10),
+                  env_id=env)  # fmt: skip
+    drawn = []
+    monkeypatch.setattr(figures, "_png", lambda fig: drawn.append(fig) or b"")
+    build_report([root], tmp_path / "report", reps=200)
+    seen: dict[str, list] = {}
+    for fig in drawn:
+        for line in fig.axes[0].get_lines():
+            group = line.get_label().split(" (")[0]
+            if group in ("ddpg", "td3", "td3-3c"):
+                seen.setdefault(group, []).append(line.get_color())
+    assert seen.keys() == {"ddpg", "td3", "td3-3c"}
+    assert len(seen["td3-3c"]) == 3  # its steps and time figures, and disagreement
+    assert all(len(set(colours)) == 1 for colours in seen.values())
+    assert len({colours[0] for colours in seen.values()}) == 3
+
+
 def test_at_a_glance_before_any_evaluation(tmp_path: Path) -> None:
     write_run(tmp_path / "runs" / "ddpg__seed0", "ddpg", 0, ramp(0.0), np.zeros(0))
     md = build_report([tmp_path / "runs"], tmp_path / "report", reps=200).markdown.read_text()

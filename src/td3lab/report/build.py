@@ -179,12 +179,13 @@ def build_report(
     ]
     aggs = aggregates(a.metrics, reps)
     used: set[str] = set()
+    colors = figures.group_colors(a.metrics)
     _intro(doc, a, window, reps, unfinished)
-    _at_a_glance(doc, images, used, a, aggs, reps)
+    _at_a_glance(doc, images, used, a, aggs, reps, colors)
     _runs_table(doc, a.metrics, root)
     _table2(doc, a.metrics, a.thresholds)
     _aggregate(doc, aggs, a.envs, reps)
-    _figures(doc, images, used, a.metrics, a.envs, a.thresholds, window, reps)
+    _figures(doc, images, used, a.metrics, a.envs, a.thresholds, window, reps, colors)
     _definitions(doc, window)
 
     written = []
@@ -231,7 +232,13 @@ def _env_suffix(env: str, envs: list[str]) -> str:
 
 
 def _at_a_glance(
-    doc: Document, images: dict, used: set[str], a: Analysis, aggs: list[Aggregate], reps: int
+    doc: Document,
+    images: dict,
+    used: set[str],
+    a: Analysis,
+    aggs: list[Aggregate],
+    reps: int,
+    colors: dict,
 ) -> None:
     """What a reader comes for first: each group's final score with its interval, ranked,
     beside the paper's value, and the evaluation curves."""
@@ -298,7 +305,7 @@ def _at_a_glance(
         doc.para(text)
         name = _unique(f"compare_steps{_env_suffix(env, a.envs)}.png", used)
         env_metrics = [gm for gm, _ in pairs]
-        images[name], marked = figures.comparison_figure(env_metrics, t, reps, "steps")
+        images[name], marked = figures.comparison_figure(env_metrics, t, reps, "steps", colors)
         doc.image(
             name,
             "Evaluation return against environment steps",
@@ -540,7 +547,7 @@ def _pi(x: Aggregate, y: Aggregate, reps: int) -> str:
     return _ci(probability_of_improvement_ci(x.scores, y.scores, reps), n, lambda v: f"{v:.2f}")
 
 
-def _figures(doc, images, used, metrics, envs, thresholds, window, reps) -> None:
+def _figures(doc, images, used, metrics, envs, thresholds, window, reps, colors) -> None:
     doc.heading(1, "Figures")
     doc.heading(2, "Return per training episode")
     for gm in metrics:
@@ -570,7 +577,9 @@ def _figures(doc, images, used, metrics, envs, thresholds, window, reps) -> None
             2, "Evaluation return against wall-clock time" + ("" if len(envs) == 1 else f" ({env})")
         )
         name = _unique(f"compare_time{_env_suffix(env, envs)}.png", used)
-        images[name], _ = figures.comparison_figure(env_metrics, thresholds[env], reps, "time")
+        images[name], _ = figures.comparison_figure(
+            env_metrics, thresholds[env], reps, "time", colors
+        )
         doc.image(
             name,
             "Evaluation return against wall-clock time",
@@ -588,7 +597,7 @@ def _figures(doc, images, used, metrics, envs, thresholds, window, reps) -> None
         "dashed) against the discounted return the episode actually earned from s₀; mean over "
         "seeds. The gap is the overestimation bias.",
     )
-    png = figures.disagreement_figure(metrics, reps)
+    png = figures.disagreement_figure(metrics, reps, colors)
     if png is None:
         doc.para(
             "No group has two or more critics with logged disagreement: no disagreement figure."

@@ -41,11 +41,15 @@ def _png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-def _colors(n: int) -> list:
+def group_colors(metrics: list[GroupMetrics]) -> dict[str, tuple]:
+    """A colour per group label, in the order the groups first appear. A report passes the
+    colours of all its groups to every figure, so that a figure that draws only some of them
+    (one environment's, or those with two or more critics) draws each in the same colour."""
     from matplotlib import colormaps
 
     cmap = colormaps["tab10"]
-    return [cmap(i % 10) for i in range(n)]
+    labels = dict.fromkeys(gm.group.label for gm in metrics)
+    return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
 def align_on_x(
@@ -184,16 +188,23 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
 
 
 def comparison_figure(
-    metrics: list[GroupMetrics], threshold: float | None, reps: int, against: str
+    metrics: list[GroupMetrics],
+    threshold: float | None,
+    reps: int,
+    against: str,
+    colors: dict[str, tuple] | None = None,
 ) -> tuple[bytes, bool]:
     """Mean evaluation return of every group against environment steps or wall-clock time,
     with a 95% bootstrap band over seeds, and whether it marks a paper value. Against steps,
     each paper preset's Table 2 value is a marker at the right edge of its drawn curve: the
-    paper reports it at the end of its own training."""
+    paper reports it at the end of its own training. `colors`: `group_colors` of the whole
+    report; by default, of `metrics`."""
+    colors = colors or group_colors(metrics)
     fig = Figure(figsize=(10, 5))
     ax = fig.add_subplot()
     curves = []
-    for gm, color in zip(metrics, _colors(len(metrics)), strict=True):
+    for gm in metrics:
+        color = colors[gm.group.label]
         evals = [m.run.evals for m in gm.runs if m.run.evals["step"].size]
         if not evals:
             continue
@@ -296,16 +307,18 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
     return _png(fig)
 
 
-def disagreement_figure(metrics: list[GroupMetrics], reps: int) -> bytes | None:
+def disagreement_figure(
+    metrics: list[GroupMetrics], reps: int, colors: dict[str, tuple] | None = None
+) -> bytes | None:
     """Std across critics of Q_i(s, a) on training batches, for groups with two or more
-    critics; None when no group has them."""
+    critics; None when no group has them. `colors` as in `comparison_figure`."""
+    colors = colors or group_colors(metrics)
+    many = [gm for gm in metrics if gm.group.n_critics > 1]
     fig = Figure(figsize=(9, 5))
     ax = fig.add_subplot()
     drawn = 0
-    # Each group keeps the colour it has in the comparison figures.
-    for gm, color in zip(metrics, _colors(len(metrics)), strict=True):
-        if gm.group.n_critics < 2:
-            continue
+    for gm in many:
+        color = colors[gm.group.label]
         pairs = [(m.run.train["step"], m.run.train["critic_disagreement"]) for m in gm.runs]
         x, ys = align_on_x([(x, y) for x, y in pairs if x.size])
         if x.size:
