@@ -417,3 +417,31 @@ def test_bipedal_walker_resumes_exactly_mid_episode(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "did not replay" not in r.stderr
     assert_same_run(ref, out)
+
+
+def test_a_log_from_before_a_new_column_resumes_with_it(tmp_path, reference):
+    """evals.csv written before truncated_fraction existed: the resumed run adds the column,
+    empty in the old rows and filled in the new ones, and every other value is unchanged."""
+    out = tmp_path / "run"
+    proc = start(out)
+    wait_for_step(out, proc, 1300)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with open(out / "evals.csv") as f:
+        old = [{k: v for k, v in r.items() if k != "truncated_fraction"} for r in csv.DictReader(f)]
+    with open(out / "evals.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, list(old[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(old)
+    saw = int(layout.list_checkpoints(out)[-1].name[5:14])
+    r = run_cli("train", "--resume", str(out))
+    assert r.returncode == 0, r.stderr
+    got, want = rows(out / "evals.csv"), rows(reference / "evals.csv")
+    assert [int(g["step"]) for g in got] == [int(w["step"]) for w in want]
+    for g, w in zip(got, want, strict=True):
+        before = int(g["step"]) <= saw
+        assert g["truncated_fraction"] == ("" if before else w["truncated_fraction"])
+        assert {k: v for k, v in g.items() if k != "truncated_fraction"} == {
+            k: v for k, v in w.items() if k != "truncated_fraction"
+        }
+    assert any(g["truncated_fraction"] == "1.0" for g in got)  # Pendulum only truncates

@@ -93,8 +93,9 @@ def differences(expected: Path, got: Path) -> list[str]:
         if len(want) != len(have):
             found.append(f"{log}.csv: {len(have)} rows, expected {len(want)}")
         for i, (w, h) in enumerate(zip(want, have, strict=False)):
-            if w != h:
-                keys = [k for k in w if w.get(k) != h.get(k)]
+            # A column added since the rows were recorded is not compared.
+            keys = [k for k in w if w.get(k) != h.get(k)]
+            if keys:
                 found.append(f"{log}.csv row {i + 1}: {keys[0]} {h.get(keys[0])} != {w[keys[0]]}")
                 break
     return found

@@ -334,6 +334,7 @@ def _eval(args: argparse.Namespace) -> int:
         "return_min": float(r.min()),
         "return_max": float(r.max()),
         "length_mean": float(result.lengths.mean()),
+        "truncated_fraction": float(result.truncated.mean()),
         "reward_threshold": threshold,
         "solved": solved,
     }

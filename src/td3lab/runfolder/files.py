@@ -111,7 +111,30 @@ def truncate_rows(path: Path, header: list[str], rows: int) -> None:
         lines = [buf.getvalue().encode()]
     if len(lines) - 1 < rows:
         raise UsageError(f"{path} has {len(lines) - 1} rows, its checkpoint saw {rows}")
-    atomic_write_bytes(path, b"".join(lines[: rows + 1]))
+    lines = _with_header(path, lines[: rows + 1], header)
+    atomic_write_bytes(path, b"".join(lines))
+
+
+def _with_header(path: Path, lines: list[bytes], header: list[str]) -> list[bytes]:
+    """A log written before a column was added gets that column, empty in its old rows,
+    so that rows appended from now on line up with the header."""
+    found = next(csv.reader([lines[0].decode(errors="replace")]), [])
+    if found == header:
+        return lines
+    unknown = [k for k in found if k not in header]
+    if unknown:
+        raise UsageError(
+            f"{path} has columns this td3lab does not write ({', '.join(unknown[:3])}): "
+            "it comes from a newer td3lab"
+        )
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, header, lineterminator="\n", restval="")
+    writer.writeheader()
+    for values in csv.reader(line.decode(errors="replace") for line in lines[1:]):
+        if len(values) != len(found):
+            raise UsageError(f"{path} has a row of {len(values)} values under {len(found)} columns")
+        writer.writerow(dict(zip(found, values, strict=True)))
+    return [buf.getvalue().encode()]
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

@@ -35,7 +35,7 @@ LOGS: dict[str, list[str]] = {
     "episodes": ["step", "episode", "return", "length", "exploration_sigma", "wall_time"],
     "evals": [
         "step", "return_mean", "return_std", "return_min", "return_max", "length_mean",
-        "q_estimate", "q_min_estimate", "discounted_return", "wall_time",
+        "truncated_fraction", "q_estimate", "q_min_estimate", "discounted_return", "wall_time",
     ],
     "train": [
         "step", "updates", "critic_loss", "actor_loss", "q_mean", "critic_disagreement",

@@ -20,6 +20,7 @@ class EvalResult:
     q_estimates: np.ndarray  # Q_1(s0, μ(s0)) per episode
     q_min_estimates: np.ndarray  # min_i Q_i(s0, μ(s0)) per episode
     discounted_returns: np.ndarray  # Σ γ^t r_t from s0 per episode
+    truncated: np.ndarray  # per episode: ended by the time limit, not by termination
 
     def row(self) -> dict[str, float]:
         return {
@@ -28,6 +29,7 @@ class EvalResult:
             "return_min": float(self.returns.min()),
             "return_max": float(self.returns.max()),
             "length_mean": float(self.lengths.mean()),
+            "truncated_fraction": float(self.truncated.mean()),
             "q_estimate": float(self.q_estimates.mean()),
             "q_min_estimate": float(self.q_min_estimates.mean()),
             "discounted_return": float(self.discounted_returns.mean()),
@@ -37,7 +39,7 @@ class EvalResult:
 def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> EvalResult:
     """One deterministic episode per seed, with no exploration noise, each in a fresh
     environment (see `envs.episode_env`)."""
-    returns, lengths, q1s, qmins, discounted = [], [], [], [], []
+    returns, lengths, q1s, qmins, discounted, cut = [], [], [], [], [], []
     for seed in seeds:
         env, obs = episode_env(env_id, seed)
         scale = ActionScaler(env.action_space)
@@ -64,6 +66,7 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
             if terminated or truncated:
                 break
         env.close()
+        cut.append(bool(truncated and not terminated))
         returns.append(total)
         lengths.append(length)
         discounted.append(disc)
@@ -73,6 +76,7 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         np.array(q1s),
         np.array(qmins),
         np.array(discounted),
+        np.array(cut, dtype=bool),
     )
 
 
@@ -103,6 +107,7 @@ def evaluate_population(
     gamma = np.repeat(np.asarray(gammas, dtype=np.float64), e)
     lengths = np.zeros(n, dtype=np.int64)
     live = np.ones(n, dtype=bool)
+    cut = np.zeros(n, dtype=bool)
     flat_obs = obs.reshape(n, -1)
     while live.any():
         flat_actions = actions.reshape(n, -1)
@@ -116,6 +121,7 @@ def evaluate_population(
             lengths[j] += 1
             if terminated or truncated:
                 live[j] = False
+                cut[j] = bool(truncated and not terminated)
                 env.close()
         if live.any():
             actions = pop.policy(flat_obs.reshape(k, e, -1))
@@ -126,6 +132,7 @@ def evaluate_population(
             q1s[i].astype(np.float64),
             qmins[i].astype(np.float64),
             discounted[i * e : (i + 1) * e],
+            cut[i * e : (i + 1) * e],
         )
         for i in range(k)
     ]
