@@ -14,6 +14,8 @@ OBS, ACT, B = 5, 2, 16
 
 def make_agent(algo="td3", **overrides):
     cfg = resolve(algo=algo, sets=["network.hidden=[16,16]"])
+    if "n_critics" in overrides:  # the preset's target_critics is its own n_critics
+        overrides.setdefault("target_critics", overrides["n_critics"])
     cfg = dataclasses.replace(cfg, **overrides)
     torch.manual_seed(0)
     return TD3Agent(cfg, OBS, ACT, torch.device("cpu"))
@@ -213,3 +215,65 @@ def test_update_statistics_are_logged():
     assert np.isfinite(row["actor_loss"])
     assert row["critic_disagreement"] > 0
     assert make_agent(n_critics=1).stats.read(1)["critic_disagreement"] is None
+
+
+def per_critic_targets(agent, b):
+    """Each target critic's Q'_i(s', μ'(s')) `[N, B]`, one critic at a time (no smoothing)."""
+    x = torch.cat([b.next_obs, agent.actor_target(b.next_obs)], -1)
+    n = agent.cfg.n_critics
+    return torch.stack(
+        [agent.critics_target.net(x, members=slice(i, i + 1))[0, :, 0] for i in range(n)]
+    )
+
+
+@torch.no_grad()
+def test_target_is_min_over_the_drawn_critics():
+    agent = make_agent(n_critics=4, target_critics=2, target_policy_noise=0.0)
+    for w in agent.critics_target.net.weights:
+        w.add_(torch.randn_like(w))
+    b = batch()
+    q = per_critic_targets(agent, b)
+    for drawn in ([0, 1], [1, 3], [2, 0]):
+        members = torch.zeros(4, dtype=torch.bool)
+        members[drawn] = True
+        y = td_target(agent.nets, agent.cfg, b.rewards, b.next_obs, b.terminated, None, members)
+        expected = b.rewards + agent.cfg.gamma * torch.minimum(q[drawn[0]], q[drawn[1]])
+        torch.testing.assert_close(y, expected)
+    # The subset matters: the min over all four is lower somewhere.
+    all_four = b.rewards + agent.cfg.gamma * q.min(0).values
+    assert (all_four < expected - 1e-6).any()
+
+
+def test_target_critics_are_drawn_from_the_agents_generator():
+    a = make_agent(n_critics=3, target_critics=2)
+    draws = [a.target_members() for _ in range(50)]
+    assert all(int(d.sum()) == 2 and d.dtype == torch.bool for d in draws)
+    assert len({tuple(d.tolist()) for d in draws}) == 3  # every pair of three comes up
+    b = make_agent(n_critics=3, target_critics=2)
+    assert all(torch.equal(x, b.target_members()) for x in draws)  # same seed, same draws
+    # With M = N nothing is drawn: the generator's stream, and so the run, is as before.
+    full = make_agent(n_critics=3)
+    state = full.generator.get_state()
+    assert full.target_members() is None
+    assert torch.equal(state, full.generator.get_state())
+
+
+def test_an_update_with_target_critics_uses_the_subset():
+    """One update's critic loss is the one to a target over the drawn critics."""
+    agent = make_agent(
+        n_critics=3, target_critics=1, target_policy_noise=0.0, policy_delay=5,
+        precision="fp32", compile=False,
+    )  # fmt: skip
+    with torch.no_grad():
+        for w in agent.critics_target.net.weights:
+            w.add_(torch.randn_like(w))
+    b = batch()
+    generator = agent.generator.get_state()
+    members = agent.target_members()
+    agent.generator.set_state(generator)
+    with torch.no_grad():
+        q_now = agent.critics(b.obs, b.actions)
+        y = b.rewards + agent.cfg.gamma * per_critic_targets(agent, b)[members][0]
+    expected = ((q_now - y) ** 2).mean(dim=-1).sum()
+    agent.update(b)
+    torch.testing.assert_close(agent.stats.read(3)["critic_loss"], float(expected))

@@ -445,3 +445,94 @@ def test_a_log_from_before_a_new_column_resumes_with_it(tmp_path, reference):
             k: v for k, v in w.items() if k != "truncated_fraction"
         }
     assert any(g["truncated_fraction"] == "1.0" for g in got)  # Pendulum only truncates
+
+
+# ---------------------------------------------------------------- extending a run
+def train_tiny(out, total, *sets):
+    """RESUME_TRAIN's run, eager (compile=false: seconds, not a compile), to `total` steps."""
+    argv = [*TRAIN[: TRAIN.index("--total-steps")], "--total-steps", str(total)]
+    for item in [*SETS, "compile=false", *sets]:
+        argv += ["--set", item]
+    return run_cli(*argv, "--out", str(out))
+
+
+def snapshot(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_finished_run_extended_is_the_run_trained_that_long(tmp_path):
+    """Trained to 1,000 steps, then `--resume --total-steps 2000`: the rows, every tensor
+    of the final checkpoint and of best.safetensors of the run trained to 2,000 from the
+    start; config.json and run.json say 2,000."""
+    long, short = tmp_path / "long", tmp_path / "short"
+    assert train_tiny(long, 2000).returncode == 0
+    r = train_tiny(short, 1000)
+    assert r.returncode == 0, r.stderr
+    assert layout.read_status(short).finished(1000)
+    r = run_cli("train", "--resume", str(short), "--total-steps", "2000")
+    assert r.returncode == 0, r.stderr
+    assert f"extending {short} from 1,000 to 2,000 steps" in r.stderr
+    assert_same_run(long, short)
+    for want, got in (
+        (layout.list_checkpoints(long)[-1], layout.list_checkpoints(short)[-1]),
+        (long / layout.BEST, short / layout.BEST),
+    ):
+        want, got = load_file(want), load_file(got)
+        assert want.keys() == got.keys()
+        assert all(torch.equal(want[k], got[k]) for k in want)
+    assert layout.read_config(short) == layout.read_config(long)
+    status = layout.read_status(short)
+    assert status.finished(2000) and status.get("resumed_from_step") == 1000
+
+
+def test_a_run_is_neither_shortened_nor_extended_past_an_odd_final_evaluation(tmp_path):
+    """A smaller --total-steps, and a larger one for a run whose final evaluation came at a
+    step that is no multiple of eval_every (600 with eval_every 500: a run trained longer
+    never evaluates at 600): one line, exit 2, and not a byte of the folder changed."""
+    run = tmp_path / "run"
+    r = train_tiny(run, 600)
+    assert r.returncode == 0, r.stderr
+    before = snapshot(run)
+    for total, reason in (("400", "would shorten it"), ("1000", "eval_every=500")):
+        r = run_cli("train", "--resume", str(run), "--total-steps", total)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.count("\n") == 1 and reason in r.stderr, r.stderr
+        assert snapshot(run) == before
+
+
+def test_a_resumed_run_keeps_the_precision_it_trained_with(tmp_path):
+    """A run with precision=auto whose run.json says it trained in the precision `auto`
+    does not pick here (as if trained on another CPU) resumes in that precision, and says
+    so; a run.json naming no precision td3lab computes in is refused in one line."""
+    import json
+
+    from td3lab.algo import fast
+
+    run = tmp_path / "run"
+    r = train_tiny(run, 400, "precision='auto'", "checkpoint_every=0", "eval_every=200")
+    assert r.returncode == 0, r.stderr
+    here = fast.resolve_precision("auto", torch.device("cpu"))
+    other = {"fp32": "bf16", "bf16": "fp32"}[here]
+    assert layout.read_status(run).get("precision") == here
+    status_file = run / layout.STATUS
+    status = json.loads(status_file.read_text())
+    status_file.write_text(json.dumps({**status, "precision": other}))
+
+    trainer = Trainer.open_run(run, progress=False)
+    try:
+        assert trainer.agent.precision == other
+        assert trainer.notes == [
+            f"trained in {other}; resuming in {other} (precision=auto would pick {here} on "
+            "this machine)"
+        ]
+    finally:
+        trainer._close_logs()
+    r = run_cli("train", "--resume", str(run), "--total-steps", "600")
+    assert r.returncode == 0, r.stderr
+    assert f"precision=auto would pick {here}" in r.stderr
+    assert layout.read_status(run).get("precision") == other  # what the update ran in
+    assert layout.read_config(run)["precision"] == "auto"  # the config stays as asked
+
+    status_file.write_text(json.dumps({**status, "precision": "fp16"}))
+    r = run_cli("train", "--resume", str(run))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "fp16" in r.stderr, r.stderr

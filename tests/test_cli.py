@@ -59,6 +59,9 @@ BAD = [
     (["--algo", "td4"], "unknown preset"),
     (["--set", "no_such_key=1"], "unknown config key"),
     (["--set", "n_critics=0"], "n_critics"),
+    (["--set", "target_critics=3"], "target_critics must be at most n_critics (2)"),
+    (["--set", "target_critics=0"], "target_critics must be at least 1"),
+    (["--set", "target_critics=-1"], "target_critics must be at least 1"),
     (["--set", "actor_lr=-0.001"], "actor_lr"),
     (["--set", "batch_size=2000", "--set", "buffer_size=1000"], "batch_size"),
     (["--set", "tau=0"], "tau"),
@@ -147,3 +150,115 @@ def test_jemalloc_setting_names_a_library(tmp_path, monkeypatch):
     assert preload_env({"LD_PRELOAD": "/x/libother.so"})["LD_PRELOAD"] == f"{lib}:/x/libother.so"
     monkeypatch.setenv("TD3LAB_JEMALLOC", "0")
     assert find_jemalloc() is None and "LD_PRELOAD" not in preload_env({})
+
+
+# A tiny trained run for the tests that try to write over its files.
+TINY = [*SMALL, "--set", "compile=false", "--set", "precision=fp32", "--set", "eval_every=100"]
+TINY += ["--set", "eval_episodes=1", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    r = run_cli("train", "--env", "Pendulum-v1", "--total-steps", "200", *TINY, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def snapshot(folder):
+    return {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# Commands that name a path to write; each names one of the run's own files (or a folder
+# that a report would replace whole), through `..` and a symbolic link too.
+OWN_FILE_WRITES = {
+    "export over the last checkpoint": lambda run, ckpt: [
+        "export", run, "--checkpoint", "last", "--out", ckpt
+    ],
+    "export over the best policy": lambda run, ckpt: [
+        "export", run, "--out", run / "best.safetensors"
+    ],
+    "export whose JSON is config.json": lambda run, ckpt: [
+        "export", run, "--out", run / "config.safetensors"
+    ],
+    "export through a link and ..": lambda run, ckpt: [
+        "export", run, "--out", run.parent / "link" / "tb" / ".." / "best.safetensors"
+    ],
+    "record into tb/": lambda run, ckpt: [
+        "record", run, "--out", run / "tb" / "video.mp4", "--max-frames", "2"
+    ],
+    "report into checkpoints/": lambda run, ckpt: [
+        "report", run, "--out", run / "checkpoints", "--bootstrap", "10"
+    ],
+    "report replacing the run folder": lambda run, ckpt: [
+        "report", run, "--out", run, "--bootstrap", "10"
+    ],
+    "train --force into checkpoints/": lambda run, ckpt: [
+        "train", "--env", "Pendulum-v1", "--total-steps", "200", *TINY,
+        "--out", run / "checkpoints", "--force",
+    ],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(OWN_FILE_WRITES))
+def test_no_command_but_training_writes_a_run_folders_own_files(tiny_run, tmp_path, case):
+    """A path among a run folder's own files (config.json, run.json, the CSVs,
+    best.safetensors, checkpoints/, tb/) is refused with one line before anything is
+    written; a path inside the run folder that is not one of them is written."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    (tmp_path / "link").symlink_to(run)
+    (ckpt,) = (run / "checkpoints").iterdir()
+    before = snapshot(run)
+    r = run_cli(*map(str, OWN_FILE_WRITES[case](run, ckpt)))
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "only training writes" in lines[0] or "which no report writes" in lines[0]
+    assert snapshot(run) == before
+    if case == "export over the best policy":  # beside its own files, a run folder takes more
+        r = run_cli("export", str(run), "--out", str(run / "policy.safetensors"))
+        assert r.returncode == 0, r.stderr
+        assert (run / "policy.safetensors").is_file() and (run / "policy.json").is_file()
+        assert {p: b for p, b in snapshot(run).items() if p in before} == before
+
+
+def _out_cases(tmp_path):
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "keep.txt").write_text("keep me")
+    (tmp_path / "link").symlink_to(tmp_path / "folder")
+
+
+TRAIN_TINY = ["train", "--env", "Pendulum-v1", "--total-steps", "200", *TINY]
+COMPARE_TINY = ["compare", "--algos", "td3", "--env", "Pendulum-v1", "--total-steps", "200"]
+
+
+@pytest.mark.parametrize(
+    "command, out, extra, fragment",
+    [
+        (TRAIN_TINY, "dangling", [], "symbolic link to"),
+        (TRAIN_TINY, "dangling/run", [], "symbolic link to"),
+        (TRAIN_TINY, "a_file/run", [], "a_file is a file"),
+        (TRAIN_TINY, "a_file/../run", [], "a_file is a file"),
+        (TRAIN_TINY, "link", ["--force"], "--force replaces a folder, not a link"),
+        (COMPARE_TINY, "dangling", [], "symbolic link to"),
+        (COMPARE_TINY, "a_file/run", [], "a_file is a file"),
+    ],
+)
+def test_an_out_path_that_cannot_be_a_folder_is_refused_before_training(
+    tmp_path, command, out, extra, fragment
+):
+    """--out that is a dangling link, lies under a file, or is a link --force would have to
+    delete: one line and exit 2 before training is announced, and nothing is made."""
+    _out_cases(tmp_path)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    r = run_cli(*command, "--out", str(tmp_path / out), *extra, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0] and "training" not in lines[0], r.stderr
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    assert (tmp_path / "folder" / "keep.txt").read_text() == "keep me"

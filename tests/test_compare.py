@@ -50,7 +50,11 @@ FAKE_TRAIN = textwrap.dedent(
     if a.resume:
         for folder in a.resume:
             out = Path(folder)
-            runs.append((out, json.loads((out / "config.json").read_text())))
+            cfg = json.loads((out / "config.json").read_text())
+            if a.total_steps:  # extended
+                cfg["total_steps"] = a.total_steps
+                (out / "config.json").write_text(json.dumps(cfg))
+            runs.append((out, cfg))
     else:
         out = Path(a.out)
         if out.is_dir() and any(out.iterdir()):
@@ -380,11 +384,11 @@ def test_existing_run_with_another_config_is_refused(fake: Path, tmp_path: Path,
     capsys.readouterr()
     rc = main(
         ["compare", "--algos", "ddpg", "--seeds", "0", "--env", "Pendulum-v1",
-         "--total-steps", "5000", "--out", str(out)]
+         "--total-steps", "3000", "--set", "batch_size=64", "--out", str(out)]
     )  # fmt: skip
     assert rc == 2
     err = capsys.readouterr().err
-    assert "total_steps=3000" in err and err.count("\n") == 1
+    assert "batch_size=256" in err and err.count("\n") == 1
 
 
 def test_second_compare_on_the_same_folder_is_refused(fake: Path, tmp_path: Path, capsys) -> None:
@@ -572,3 +576,164 @@ def test_a_started_population_is_formed_again_as_it_was(fake: Path, tmp_path: Pa
     again = [c["argv"] for c in calls(fake)[2:]]
     assert sorted(a[1:3] if len(a) > 2 and a[2].startswith(str(out)) else a[1:2]
                   for a in again) == sorted([first[0], [first[1][0]], [first[1][1]]])  # fmt: skip
+
+
+def test_a_diverging_run_is_reported_and_the_others_train_on(tmp_path: Path, capsys) -> None:
+    """Real trainings, one with a critic learning rate of 1e12: compare reports it as
+    DIVERGED with its reason, trains the other to the end and exits 1; a rerun neither
+    retrains it nor counts it as done, and its dry run says so."""
+    out = tmp_path / "cmp"
+    argv = ["compare", "--algos", "td3", "--seeds", "0", "--env", "Pendulum-v1",
+            "--total-steps", "600", "--grid", "critic_lr=1e12,3e-4", "--population", "off",
+            "--out", str(out), "--progress-every", "0"]  # fmt: skip
+    for item in ("learning_starts=300", "network.hidden=[32,32]", "compile=false",
+                 "buffer_size=5000", "batch_size=32", "log_every=100", "eval_every=200",
+                 "eval_episodes=2", "checkpoint_every=200"):  # fmt: skip
+        argv += ["--set", item]
+    diverging, healthy = out / "td3__critic_lr=1e12__seed0", out / "td3__critic_lr=3e-4__seed0"
+    assert main(argv) == 1
+    text = capsys.readouterr().out
+    assert re.search(r"td3 \(critic_lr=1e12\) seed 0: DIVERGED after .*: .* at step [\d,]+; "
+                     r"the last finite checkpoint is step 200", text), text  # fmt: skip
+    assert "td3 (critic_lr=3e-4) seed 0: finished (600/600 steps)" in text, text
+    assert "1 trained, 0 skipped (already finished), 0 stopped, 0 failed, 1 diverged" in text
+    assert layout.read_status(diverging).state == "diverged"
+    assert layout.read_status(healthy).finished(600)
+    trained = layout.read_status(diverging).get("wall_time")
+    assert main([*argv, "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "1 finished, 0 unfinished, 0 new, 1 diverged (skipped); nothing to run" in text, text
+    assert "td3 (critic_lr=1e12) seed 0: DIVERGED earlier (" in text, text
+    assert main(argv) == 1
+    text = capsys.readouterr().out
+    assert "0 trained, 1 skipped (already finished), 0 stopped, 0 failed, 1 diverged" in text
+    assert layout.read_status(diverging).get("wall_time") == trained  # not trained again
+
+
+@pytest.mark.parametrize(
+    "grid, spellings",
+    [
+        ("actor_lr=1e-3,0.001", "1e-3 and 0.001"),
+        ("network.hidden=[64,64],[64, 64]", "[64,64] and [64, 64]"),
+    ],
+)
+def test_two_spellings_of_one_grid_value_are_refused(
+    fake: Path, tmp_path: Path, capsys, grid: str, spellings: str
+) -> None:
+    """`1e-3` and `0.001` resolve to one config: refused with one line naming both
+    spellings, before any folder is made, rather than training the same run twice."""
+    out = tmp_path / "sweep"
+    assert run_compare(out, "--grid", grid) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{spellings} are the same value" in err, err
+    assert not out.exists() and calls(fake) == []
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is `pid`, read from /proc."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid and fields[0] not in "ZX":
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")  # a zombie has died, its reaper not yet come
+
+
+def test_a_killed_compare_takes_its_training_with_it(tmp_path: Path) -> None:
+    """SIGKILL of compare while its child trains: the child dies with it (it would go on as
+    an orphan, holding the run's lock), and the same command run again resumes the run
+    from its checkpoint and finishes it."""
+    import os
+    import signal
+
+    out = tmp_path / "cmp"
+    argv = [sys.executable, "-m", "td3lab", "compare", "--algos", "td3", "--seeds", "0",
+            "--env", "Pendulum-v1", "--total-steps", "3000", "--population", "off",
+            "--threads", "1", "--out", str(out), "--progress-every", "0"]  # fmt: skip
+    # Random actions, fast, to a checkpoint at 2,000; then 1,000 updates left to train.
+    for item in ("learning_starts=2000", "checkpoint_every=2000", "network.hidden=[32,32]",
+                 "compile=false", "precision=fp32", "buffer_size=5000", "batch_size=32",
+                 "eval_every=3000", "eval_episodes=1"):  # fmt: skip
+        argv += ["--set", item]
+    run = out / "td3__seed0"
+    compare = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[int] = []
+    try:
+        deadline = time.monotonic() + 240
+        while not layout.list_checkpoints(run):
+            assert compare.poll() is None and time.monotonic() < deadline, compare.returncode
+            time.sleep(0.05)
+        children = _children(compare.pid)
+        assert len(children) == 1, children
+        compare.kill()
+        compare.wait()
+        gone = time.monotonic() + 5
+        while _alive(children[0]) and time.monotonic() < gone:
+            time.sleep(0.05)
+        assert not _alive(children[0]), "the training outlived its compare"
+        assert not layout.read_status(run).finished(3000)
+    finally:
+        if compare.poll() is None:
+            compare.kill()
+            compare.wait()
+        for pid in children:  # only where the test fails: the orphan it started
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "finished (3,000/3,000 steps)" in r.stdout, r.stdout
+    assert layout.read_status(run).finished(3000)
+    log = layout.sweep_log(out, run.name).read_text()
+    assert "being trained by another process" not in log
+    assert "resuming" in log and "at step 2000" in log, log[-2000:]
+
+
+def test_finished_runs_asked_for_more_steps_are_extended(
+    fake: Path, tmp_path: Path, capsys
+) -> None:
+    """A folder of runs finished at 3,000 steps, compared again with --total-steps 5000:
+    compare says first that it extends them, --dry-run says so too and changes nothing,
+    and each run is resumed with `--total-steps 5000`; fewer steps than a folder's are
+    refused in one line."""
+    out = tmp_path / "cmp"
+    assert run_compare(out) == 0
+    capsys.readouterr()
+    before = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    argv = ["compare", "--algos", "ddpg,td3", "--seeds", "0,1", "--env", "Pendulum-v1",
+            "--total-steps", "5000", "--out", str(out), "--population", "off"]  # fmt: skip
+
+    assert main([*argv, "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert "extends 4 runs from 3,000 to 5,000 steps" in printed.splitlines()[0]
+    assert printed.count(", extends from 3,000 -> ") == 4
+    assert {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} == before
+    assert len(calls(fake)) == 4
+
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "extends 4 runs from 3,000 to 5,000 steps" in printed.splitlines()[0]
+    resumed = calls(fake)[4:]
+    assert sorted(c["argv"][1] for c in resumed) == sorted(
+        str(out / name) for name in ("ddpg__seed0", "ddpg__seed1", "td3__seed0", "td3__seed1")
+    )
+    for call in resumed:
+        assert call["argv"][0] == "--resume"
+        assert call["argv"][call["argv"].index("--total-steps") + 1] == "5000"
+    assert "4 trained, 0 skipped" in printed
+    assert all(layout.read_status(out / n).finished(5000) for n in ("ddpg__seed0", "td3__seed1"))
+
+    argv[argv.index("5000")] = "4000"
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "total_steps=5000" in err and "only be extended" in err and err.count("\n") == 1

@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from td3lab.config import PRESETS, Config, parse_set, resolve
+from td3lab.config import PRESETS, Config, from_dict, parse_set, resolve
 from td3lab.errors import UsageError
 from td3lab.train.exploration import exploration_sigma
 
@@ -88,6 +88,7 @@ def test_parse_set_string_and_nested():
     "sets",
     [
         ["n_critics=0"],
+        ["n_critics=2", "target_critics=3"],
         ["actor_lr=-1"],
         ["critic_lr=0"],
         ["tau=0"],
@@ -129,3 +130,14 @@ def test_noise_schedules():
     assert exploration_sigma(lin, 5000) == pytest.approx(0.1)
     assert exploration_sigma(exp, 600) == pytest.approx(0.2)
     assert exploration_sigma(exp, 1100) == pytest.approx(0.1)
+
+
+def test_target_critics_defaults_to_every_critic():
+    """Not given, M is N: the presets, a changed n_critics, and a config.json written before
+    the field existed all take the min over every critic."""
+    assert resolve(algo="td3-3c").target_critics == 3
+    assert resolve(algo="td3", sets=["n_critics=5"]).target_critics == 5
+    assert resolve(algo="td3-3c", sets=["target_critics=2"]).target_critics == 2
+    old = resolve(algo="td3-3c").to_dict()
+    del old["target_critics"]
+    assert from_dict(old).to_dict() == resolve(algo="td3-3c").to_dict()

@@ -428,7 +428,7 @@ def test_every_status_of_run_json_is_documented():
 
     loop = (ROOT / "src/td3lab/train/loop.py").read_text()
     written = set(re.findall(r'write_status\("(\w+)"', loop))
-    assert written == set(STATUSES) == {"running", "finished", "interrupted", "failed"}
+    assert written == set(STATUSES) == {"running", "finished", "interrupted", "failed", "diverged"}
     doc = (ROOT / "docs" / "run-folder.md").read_text()
     for status in written:
         assert f"`{status}`" in doc, status
@@ -445,3 +445,166 @@ def test_checkpoint_hash_covers_tensors_and_metadata(tmp_path, reference):
     t[key] = t[key].clone()
     t[key].view(-1)[0] += 1
     assert ckpt.content_hash(t, loaded.metadata) != digest
+
+
+# ------------------------------------------------------------------ issue 26, second pass
+
+
+@pytest.mark.parametrize("length", [0, 8, 100])
+def test_a_latest_checkpoint_cut_inside_its_header_falls_back(tmp_path, reference, length):
+    # A copy cut short before its header is whole holds no format to read: in a run's
+    # checkpoints, under a checkpoint's name, it is damaged all the same.
+    run = copy_run(reference, tmp_path / "run")
+    latest = layout.list_checkpoints(run)[-1]
+    cut = latest.read_bytes()[:length]
+    latest.write_bytes(cut)
+    r = run_cli("train", "--resume", str(run))
+    assert r.returncode == 0, r.stderr
+    assert "damaged" in r.stderr and "resuming from step 1980" in r.stderr, r.stderr
+    assert (latest.parent / (latest.name + ".damaged")).read_bytes() == cut  # kept
+    assert_same_run(reference, run)
+
+
+def optimizer_edit(field, value, params="all"):
+    """An edit of every (or the first) critic parameter's Adam `field` in a checkpoint."""
+
+    def edit(t):
+        keys = sorted(k for k in t if k.startswith("agent/critic_optimizer/") and k.endswith(field))
+        for key in keys if params == "all" else keys[:1]:
+            t[key] = torch.full_like(t[key], value) if value is not None else t[key] + 1
+
+    return edit
+
+
+OPTIMIZER_EDITS = {
+    "step negative": optimizer_edit("/step", -5.0),
+    "step 1e30": optimizer_edit("/step", 1e30),
+    "step unequal across parameters": optimizer_edit("/step", None, params="first"),
+    "second moment negative": optimizer_edit("/exp_avg_sq", -1.0, params="first"),
+}
+
+
+@pytest.mark.parametrize("edit", OPTIMIZER_EDITS, ids=list(OPTIMIZER_EDITS))
+def test_impossible_adam_state_is_refused(tmp_path, reference, edit):
+    run = copy_run(reference, tmp_path / "run")
+    rewrite(layout.list_checkpoints(run)[-1], tensors=OPTIMIZER_EDITS[edit])
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "step-000002000.safetensors" in err and "critic_optimizer" in err, err
+    assert snapshot(run) == before
+
+
+def drop_last_action(t):
+    t["episode/actions"] = t["episode/actions"][:-1].clone()
+
+
+def zero_python_generator(s):
+    s["rng"]["python"][1] = [0] * 624 + [624]
+
+
+@pytest.mark.parametrize(
+    "tensors, state, says",
+    [
+        (drop_last_action, None, "the episode in progress has 179 actions"),
+        (None, zero_python_generator, "Python's generator state is all zeros"),
+    ],
+    ids=["an action short", "python generator all zeros"],
+)
+def test_an_episode_that_does_not_fit_its_step_is_refused(
+    tmp_path, reference, tensors, state, says
+):
+    # Step 1980 is 180 steps into its episode; the episode ended at 1800 per episodes.csv.
+    run = copy_run(reference, tmp_path / "run")
+    *_, mid, final = layout.list_checkpoints(run)
+    final.unlink()
+    rewrite(mid, state=state, tensors=tensors)
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "step-000001980.safetensors" in err and says in err, err
+    assert snapshot(run) == before
+
+
+def test_an_absurd_observation_in_the_buffer_is_refused(tmp_path, reference):
+    def absurd(t):
+        t["buffer/next_obs"] = t["buffer/next_obs"].clone()
+        t["buffer/next_obs"][7, 2] = 1e38  # finite, but Pendulum's speed is within ±8
+
+    run = copy_run(reference, tmp_path / "run")
+    rewrite(layout.list_checkpoints(run)[-1], tensors=absurd)
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "buffer.next_obs holds values far outside the observation space" in err, err
+    assert snapshot(run) == before
+
+
+def test_a_file_of_a_newer_format_says_so(tmp_path, reference):
+    loaded = ckpt.read(reference / layout.BEST)
+    newer = tmp_path / "newer.safetensors"
+    ckpt.write(newer, dict(loaded.tensors), {**loaded.metadata, "format": "td3lab-policy-7"})
+    err = one_line_error(run_cli("eval", str(newer), "--episodes", "1"))
+    assert "is a td3lab policy file of format 7; this td3lab reads format 3" in err, err
+    assert "newer td3lab" in err
+    # In place of the latest checkpoint it is refused, not set aside: it is not damaged.
+    run = copy_run(reference, tmp_path / "run")
+    latest = layout.list_checkpoints(run)[-1]
+    loaded = ckpt.read(latest)
+    ckpt.write(latest, dict(loaded.tensors), {**loaded.metadata, "format": "td3lab-checkpoint-4"})
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run)))
+    assert "is a td3lab checkpoint of format 4; this td3lab reads format 3" in err, err
+    assert snapshot(run) == before
+
+
+# The issue's diverging run (learning rates of 1e12), small and short; an evaluation and a
+# checkpoint at step 200 fall before learning starts at 300, so both are finite.
+DIVERGING = [
+    "train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "600",
+    "--set", "learning_starts=300", "--set", "critic_lr=1e12", "--set", "actor_lr=1e12",
+    "--set", "network.hidden=[32,32]", "--set", "compile=false", "--set", "buffer_size=5000",
+    "--set", "batch_size=32", "--set", "log_every=100", "--set", "eval_every=200",
+    "--set", "eval_episodes=2", "--set", "checkpoint_every=200",
+]  # fmt: skip
+
+
+def csv_cells(run):
+    import csv
+
+    for name in layout.LOGS:
+        with open(layout.log_path(run, name), newline="") as f:
+            for row in csv.DictReader(f):
+                yield from ((name, k, v) for k, v in row.items() if v != "")
+
+
+def test_a_diverging_run_stops_with_exit_3_and_writes_nothing_non_finite(tmp_path):
+    """The first NaN or inf stops the run: one line that names the quantity, the step and
+    the last finite checkpoint; run.json `diverged`; every CSV cell finite; the kept
+    checkpoint and best policy finite, and `eval` reads them."""
+    import math
+    import re
+
+    run = tmp_path / "run"
+    r = run_cli(*DIVERGING, "--out", str(run))
+    assert r.returncode == 3, r.stderr
+    assert "Traceback" not in r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1, r.stderr
+    pattern = (
+        r"td3lab: error: (.+ is (nan|inf|-inf) at step ([\d,]+); "
+        r"the last finite checkpoint is step 200)"
+    )
+    m = re.fullmatch(pattern, errors[0])
+    assert m, errors[0]
+    status = layout.read_status(run)
+    assert status.state == "diverged"
+    assert status.get("reason") == m.group(1)
+    assert status.get("diverged_at_step") == int(m.group(3).replace(",", "")) > 300
+    for name, column, cell in csv_cells(run):
+        assert math.isfinite(float(cell)), (name, column, cell)
+    (kept,) = layout.list_checkpoints(run)
+    assert layout.checkpoint_step(kept.name) == 200
+    for path in (kept, run / layout.BEST):
+        for key, t in ckpt.read(path).tensors.items():
+            assert not t.is_floating_point() or bool(torch.isfinite(t).all()), (path, key)
+    for which in ("best", "last"):
+        r = run_cli("eval", str(run), "--checkpoint", which, "--episodes", "2")
+        assert r.returncode == 0, r.stderr

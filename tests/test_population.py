@@ -64,6 +64,7 @@ MEMBERS = [(0, 1e-3, 0.005), (1, 3e-4, 0.01), (2, 2e-3, 0.05)]
         ("td3", [], 4),
         ("ddpg", [], 4),
         ("td3-3c", [], 4),
+        ("td3-3c", ["target_critics=2"], 4),
         ("td3", ["gamma=0.9", "target_policy_noise=0.3", "target_noise_clip=0.4"], 4),
         ("td3-new-layers", ["network.hidden=[32,24]"], 1),
     ],
@@ -123,15 +124,16 @@ def test_population_acts_as_each_agent():
             np.testing.assert_allclose(actions[i, e], agent.policy(obs[i, e]), atol=1e-6)
 
 
-def test_compiled_population_update_equals_eager():
+@pytest.mark.parametrize("algo,sets", [("td3", []), ("td3-3c", ["target_critics=2"])])
+def test_compiled_population_update_equals_eager(algo, sets):
     """fp32+compile computes the population update of fp32 eager (critic and full stage)."""
     pytest.importorskip("torch._inductor")
     from td3lab.algo.fast import compiler_missing
 
     if compiler_missing(torch.device("cpu")) is not None:
         pytest.skip("no C++ compiler")
-    eager = PopulationAgent(make_agents("td3", MEMBERS))
-    compiled = PopulationAgent(make_agents("td3", MEMBERS, mode=("fp32", True)))
+    eager = PopulationAgent(make_agents(algo, MEMBERS, *sets))
+    compiled = PopulationAgent(make_agents(algo, MEMBERS, *sets, mode=("fp32", True)))
     assert compiled.compiled
     for u in range(2):
         b = stack(batches(len(MEMBERS), seed=u))
@@ -449,3 +451,85 @@ def rows_of(run, name):
 
     with open(run / f"{name}.csv", newline="") as f:
         return list(csv.DictReader(f))
+
+
+def test_a_member_that_diverges_stops_the_population_and_the_others_go_on(tmp_path, capsys):
+    """Two members, one with a critic learning rate of 1e12: the population stops with
+    exit 3, the diverging member's run.json says diverged, the other is checkpointed and
+    interrupted at the same step, and compare trains it on alone to the end."""
+    import re
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    out = tmp_path / "pop"
+    argv = ["compare", "--algos", "td3", "--seeds", "0", "--env", "Pendulum-v1",
+            "--total-steps", "600", "--grid", "critic_lr=1e12,3e-4", "--population", "on",
+            "--out", str(out), "--progress-every", "0", "--threads", "1"]  # fmt: skip
+    for item in ("learning_starts=300", "network.hidden=[32,32]", "compile=false",
+                 "buffer_size=5000", "batch_size=32", "log_every=100", "eval_every=200",
+                 "eval_episodes=2", "checkpoint_every=200"):  # fmt: skip
+        argv += ["--set", item]
+    diverging, healthy = out / "td3__critic_lr=1e12__seed0", out / "td3__critic_lr=3e-4__seed0"
+    assert main(argv) == 1
+    text = capsys.readouterr().out
+    assert "td3 (critic_lr=1e12) seed 0: DIVERGED after" in text, text
+    m = re.search(r"td3 \(critic_lr=3e-4\) seed 0: stopped at ([\d,]+)/600 steps, a member of "
+                  r"its population diverged; it goes on alone", text)  # fmt: skip
+    assert m, text
+    assert "td3 (critic_lr=3e-4) seed 0: finished (600/600 steps)" in text, text
+    status = layout.read_status(diverging)
+    assert status.state == "diverged"
+    assert status.get("reason").endswith("the last finite checkpoint is step 200")
+    log = (out / "logs" / "td3__critic_lr=1e12__seed0+1.log").read_text()
+    errors = [line for line in log.splitlines() if line.startswith("td3lab: error:")]
+    stopped_at = m.group(1)
+    assert errors == [
+        f"td3lab: error: td3__critic_lr=1e12__seed0: {status.get('reason')}; the other 1 "
+        f"member(s) are checkpointed at step {stopped_at}: resume each alone with td3lab "
+        "train --resume RUN"
+    ], log
+    assert layout.read_status(healthy).finished(600)
+    assert layout.read_status(healthy).get("resumed_from_step") == int(stopped_at)
+
+
+def snapshot(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_population_is_extended_exactly(reference, tmp_path, capsys):
+    """A population trained to 1,000 steps and extended to 1,500, by `train --resume` of
+    its members and by compare (which says so before it starts, and whose --dry-run says
+    it too and changes nothing), gives each member the rows and the final checkpoint of
+    the population trained to 1,500 from the start."""
+    import shutil
+
+    from td3lab.cli import main
+    from td3lab.runfolder import layout
+
+    short = tmp_path / "short"
+    argv = compare_argv(short)
+    argv[argv.index("--total-steps") + 1] = "1000"
+    assert main(argv) == 0
+    by_compare = tmp_path / "by_compare"
+    shutil.copytree(short, by_compare)
+    capsys.readouterr()
+
+    folders = [str(short / name) for name in MEMBER_NAMES]
+    assert main(["train", "--resume", *folders, "--total-steps", "1500", "--no-progress"]) == 0
+    assert f"extending {', '.join(folders)} from 1,000 to 1,500 steps" in capsys.readouterr().err
+    assert_same_runs(reference, short, MEMBER_NAMES)
+
+    before = snapshot(by_compare)
+    assert main([*compare_argv(by_compare), "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert "extends 3 runs from 1,000 to 1,500 steps" in printed.splitlines()[0]
+    assert printed.count("resumes at 1,000/1,500 steps, extends from 1,000 (population of 3)") == 3
+    assert snapshot(by_compare) == before
+    assert main(compare_argv(by_compare)) == 0
+    assert "extends 3 runs from 1,000 to 1,500 steps" in capsys.readouterr().out
+    assert_same_runs(reference, by_compare, MEMBER_NAMES)
+    for name in MEMBER_NAMES:
+        status = layout.read_status(by_compare / name)
+        assert status.finished(1500) and status.get("population") == MEMBER_NAMES
+        assert status.get("resumed_from_step") == 1000

@@ -45,6 +45,7 @@ def write_run(
     status: str = "finished",
     env_id: str = "BipedalWalker-v3",
     total_steps: int | None = None,
+    truncated: float = 0.0,
     **config: object,
 ) -> dict:
     """A run folder as docs/run-folder.md describes it: episodes of EP_LEN steps, one
@@ -68,7 +69,13 @@ def write_run(
         step = EVAL_EVERY * (k + 1)
         disc = 50.0 + k
         t = wall[step // EP_LEN - 1]
-        rows.append([step, r, 1.0, r - 1, r + 1, EP_LEN, disc + bias, disc + bias - 3, disc, t])
+        values = {
+            "step": step, "return_mean": r, "return_std": 1.0, "return_min": r - 1,
+            "return_max": r + 1, "length_mean": EP_LEN, "truncated_fraction": truncated,
+            "q_estimate": disc + bias, "q_min_estimate": disc + bias - 3,
+            "discounted_return": disc, "wall_time": t,
+        }  # fmt: skip
+        rows.append([values[k] for k in LOGS["evals"]])  # whichever columns this td3lab has
     write_csv(folder / "evals.csv", LOGS["evals"], rows)
     n_critics = cfg["n_critics"]
     write_csv(
@@ -262,7 +269,8 @@ def test_at_a_glance_ranks_groups_beside_the_paper(synthetic: Path, tmp_path: Pa
     point, lo, hi = (float(v) for v in re.findall(r"-?\d+\.\d", cells[3]))
     assert point == 300.0 and 288.0 <= lo < point < hi <= 312.0
     assert cells[4] == "380.0 ± 12.0" and cells[5] == "3/3"
-    assert cells[6] == f"{PAPER_TABLE2['td3-3c'][0]:.0f}"
+    assert cells[6] == "0.00 ± 0.00"  # no evaluation episode ran out the clock
+    assert cells[7] == f"{PAPER_TABLE2['td3-3c'][0]:.0f}"
     ddpg = [c.strip() for c in rows[1].split("|")[1:-1]]
     assert ddpg[3] == "-50.0 (2 seeds, too few for a CI)" and ddpg[5] == "0/2"
     assert "td3-3c 300.0 > ddpg -50.0" in glance
@@ -364,7 +372,7 @@ def test_a_group_keeps_its_colour_across_the_environments_of_a_report(
             if group in ("ddpg", "td3", "td3-3c"):
                 seen.setdefault(group, []).append(line.get_color())
     assert seen.keys() == {"ddpg", "td3", "td3-3c"}
-    assert len(seen["td3-3c"]) == 3  # its steps and time figures, and disagreement
+    assert len(seen["td3-3c"]) == 4  # steps, time and time-limit figures, and disagreement
     assert all(len(set(colours)) == 1 for colours in seen.values())
     assert len({colours[0] for colours in seen.values()}) == 3
 
@@ -619,3 +627,135 @@ def test_run_folders_are_named_relative_to_the_paths_given(tmp_path: Path) -> No
     summary = json.loads((out / "summary.json").read_text())
     assert summary["commands"] == [command]  # each sweep folder once
     assert sorted(r["folder"] for r in summary["runs"]) == folders
+
+
+def test_a_diverged_run_is_shown_as_diverged_not_as_nan_curves(tmp_path: Path) -> None:
+    """A run whose run.json says diverged is listed with its step and reason; a folder an
+    older td3lab wrote on through a divergence (NaN rows, run.json "finished") is shown as
+    diverged at its first NaN row, its curves cut there."""
+    root = tmp_path / "runs"
+    write_run(root / "td3__seed0", "td3", 0, ramp(0.0), alternating(50.0, 5.0, 10))
+    new = root / "td3__seed1"
+    write_run(new, "td3", 1, ramp(0.0)[:300], alternating(50.0, 5.0, 3), status="diverged",
+              total_steps=150_000)  # fmt: skip
+    reason = "critic_loss is nan at step 30,000; the last finite checkpoint is step 25,000"
+    status = json.loads((new / "run.json").read_text())
+    status.update(reason=reason, diverged_at_step=30_000, steps_done=30_000)
+    (new / "run.json").write_text(json.dumps(status))
+    old = root / "td3__seed2"
+    write_run(old, "td3", 2, ramp(0.0), alternating(50.0, 5.0, 10))
+    at = 5 * EVAL_EVERY  # the old td3lab wrote NaN from its fifth evaluation on
+    for name in ("evals", "train"):
+        path = layout.log_path(old, name)
+        lines = path.read_text().splitlines()
+        for i, line in enumerate(lines[1:], 1):
+            cells = line.split(",")
+            if float(cells[0]) >= at:
+                lines[i] = ",".join([cells[0], *("nan" for _ in cells[1:-1]), cells[-1]])
+        path.write_text("\n".join(lines) + "\n")
+    result = build_report([root], tmp_path / "report", reps=200)
+    assert sorted(result.unfinished) == [
+        f"td3__seed1: diverged at step 30,000 ({reason}), 30,000/150,000 steps",
+        f"td3__seed2: diverged at step {at:,} (its CSVs hold NaN or infinite values from "
+        f"there on), {at:,}/150,000 steps",
+    ]
+    assert any("td3__seed2: its CSVs hold NaN" in w for w in result.warnings), result.warnings
+    md = result.markdown.read_text()
+    assert "| diverged |" in md
+    for run in analyse([root]).runs:
+        assert np.isfinite(run.evals["return_mean"]).all()
+        assert np.isfinite(run.train["critic_loss"]).all()
+    assert "nan" not in (tmp_path / "report" / "summary.csv").read_text().lower()
+
+
+# Values of the wrong type in a hand-edited run.json, each in the summary column that shows
+# it (the column is empty: unknown) or, for fields the summary has no column for, nowhere.
+MISTYPED_STATUS = [
+    ("td3lab_commit", {"a": 1}, "td3lab_commit"),
+    ("torch_version", [1], "torch_version"),
+    ("cpu_cores", -1e999, "cpu_cores"),
+    ("population", [{"a": 1}], None),
+    ("device_name", [1], "device_name"),
+    ("compiled", "yes", "compiled"),
+    ("status", {"a": 1}, "status"),
+]
+
+
+@pytest.mark.parametrize("field, value, column", MISTYPED_STATUS)
+def test_a_mistyped_run_json_value_is_unknown_and_a_report_is_written_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, field: str, value: object, column: str
+) -> None:
+    """A run.json value of the wrong type is shown as unknown, never a traceback; and a
+    report that fails part-way leaves the earlier report as it was, with no new file in it
+    and no temporary folder beside it."""
+    from td3lab.report import build
+
+    run = tmp_path / "run"
+    write_run(run, "td3", 0, np.linspace(-100, 0, 40), np.zeros(4))
+    status = json.loads((run / "run.json").read_text())
+    status[field] = value
+    (run / "run.json").write_text(json.dumps(status))
+    out = tmp_path / "report"
+    assert main(["report", str(run), "--out", str(out), "--bootstrap", "50"]) == 0
+    with open(out / "summary.csv", newline="") as f:
+        (row,) = csv.DictReader(f)
+    if column is not None:
+        assert row[column] == ("unknown" if column == "status" else ""), row[column]
+    assert row["population"] == "1"
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("killed while writing the summary")
+
+    monkeypatch.setattr(build, "write_summary", fail)
+    with pytest.raises(RuntimeError):
+        build_report([run], out, window=5, reps=50)  # other figures than the first report's
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report", "run"]
+
+
+def test_a_walker_that_stands_is_called_so(tmp_path: Path) -> None:
+    """Late evaluations that run out the clock far below the threshold: the stability word
+    says "(stands)", At a glance says how many seeds stand, summary.csv has the share, and
+    the time-limit figure is drawn. Running out the clock with a high return is not standing."""
+    n = 200
+    flat = np.full(n, -50.0)
+    for seed in (0, 1, 2):
+        write_run(tmp_path / f"td3-3c__seed{seed}", "td3-3c", seed, flat, np.full(20, -50.0),
+                  truncated=1.0)  # fmt: skip
+        write_run(tmp_path / f"td3__seed{seed}", "td3", seed, flat + 250, np.full(20, 200.0),
+                  truncated=1.0)  # fmt: skip
+    out = tmp_path / "report"
+    result = build_report([tmp_path], out=out, reps=200)
+    md = result.markdown.read_text()
+    table2 = md[md.index("## Average reward and stability") :]
+    row = next(line for line in table2.splitlines() if line.startswith("| td3-3c"))
+    assert "(stands)" in row
+    row = next(line for line in table2.splitlines() if line.startswith("| td3 "))
+    assert "(stands)" not in row  # slow, but past half the threshold: not standing
+    assert "Standing, not walking: td3-3c in 3 of 3 seeds" in md
+    assert "(3/3 stand)" in md
+    assert (out / "truncated.png").is_file()
+    with open(out / "summary.csv") as f:
+        rows = {r["group"] + r["seed"]: r for r in csv.DictReader(f)}
+    assert float(rows["td3-3c0"]["truncated_fraction_last_20pct"]) == 1.0
+    assert rows["td3-3c0"]["stands"] == "True" and rows["td30"]["stands"] == "False"
+
+
+def test_runs_written_before_the_time_limit_column_still_report(tmp_path: Path) -> None:
+    """evals.csv without truncated_fraction (an older td3lab): the report is whole, with the
+    share unknown and no time-limit figure."""
+    run = tmp_path / "td3__seed0"
+    write_run(run, "td3", 0, np.linspace(-100, 200, 200), np.linspace(-100, 200, 20))
+    with open(run / "evals.csv") as f:
+        old = [{k: v for k, v in r.items() if k != "truncated_fraction"} for r in csv.DictReader(f)]
+    with open(run / "evals.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, list(old[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(old)
+    out = tmp_path / "report"
+    build_report([run], out=out, reps=200)
+    assert (out / "report.md").is_file() and not (out / "truncated.png").exists()
+    with open(out / "summary.csv") as f:
+        (row,) = csv.DictReader(f)
+    assert row["truncated_fraction_last_20pct"] == "" and row["stands"] == "False"

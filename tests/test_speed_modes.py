@@ -346,6 +346,13 @@ def test_train_freq_batches_updates_and_resumes_exactly(tmp_path):
     ]
 
 
+def test_target_critics_draws_resume_exactly(tmp_path):
+    # The draws of the target's critics come from the agent's generator, which the
+    # checkpoint holds: a resumed run draws what the uninterrupted one drew.
+    fields = {"n_critics": 3, "target_critics": 2, "checkpoint_every": 250}
+    assert_resumes_exactly(tmp_path, ("fp32", False), 250, **fields)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.parametrize("mode", speed_modes(), ids=mode_id)
 def test_every_mode_runs_on_cuda(mode):
@@ -356,3 +363,20 @@ def test_every_mode_runs_on_cuda(mode):
         a.update(b)
     assert all(p.is_cuda and torch.isfinite(p).all() for p in a.actor.parameters())
     assert np.isfinite(a.stats.read(2)["critic_loss"])
+
+
+@pytest.mark.parametrize("mode", [m for m in speed_modes() if m != ("fp32", False)], ids=mode_id)
+def test_every_mode_computes_the_target_over_the_drawn_critics(mode):
+    """target_critics < n_critics in every mode: the same draws, and the fp32 eager update's
+    critic statistics within the mode's tolerance, over updates whose draws differ."""
+    _, stat_tol = TOLERANCE[mode[0]]
+    sets = ("target_critics=1", "policy_delay=1")
+    ref, other = make_agent("td3-3c", ("fp32", False), *sets), make_agent("td3-3c", mode, *sets)
+    for k in range(3):
+        for a in (ref, other):
+            a.update(fixed_batch(k))
+        assert torch.equal(ref.generator.get_state(), other.generator.get_state())
+    assert other.compiled == (mode[1] and COMPILER)
+    r, o = ref.stats.read(3), other.stats.read(3)
+    for key in ("critic_loss", "q_mean", "actor_loss"):
+        assert abs(o[key] - r[key]) <= stat_tol * abs(r[key]) + 1e-6, key

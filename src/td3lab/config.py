@@ -62,7 +62,14 @@ class Config:
         "deviation from it that runs faster on a CPU (docs/speed.md)",
         default=1,
     )
-    n_critics: int = _help("number N of critics; the target takes the min over all N", default=2)
+    n_critics: int = _help(
+        "number N of critics; the target takes the min over target_critics of them", default=2
+    )
+    target_critics: int = _help(
+        "M: the target takes the min over M of the N critics, drawn at random without "
+        "replacement for each update (REDQ's in-target minimisation); default: all N",
+        default=0,
+    )
     policy_delay: int = _help("critic updates per actor and target update", default=2)
     target_policy_noise: float = _help("σ of the target smoothing noise (0: none)", default=0.2)
     target_noise_clip: float = _help("clip of the target smoothing noise", default=0.5)
@@ -101,6 +108,12 @@ class Config:
         default=True,
     )
     network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def __post_init__(self) -> None:
+        # 0 stands for "not given": all N critics, which every preset and every config
+        # written before the field existed means.
+        if self.target_critics == 0:
+            self.target_critics = self.n_critics
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -212,6 +225,10 @@ def parse_set(item: str) -> dict[str, Any]:
 
 def from_dict(values: dict[str, Any]) -> Config:
     cfg = _build(Config, values)
+    given = values.get("target_critics")
+    if isinstance(given, int) and not isinstance(given, bool) and given < 1:
+        # 0 is the dataclass's "not given"; said by a user, it is an impossible value.
+        raise UsageError("target_critics must be at least 1")
     validate(cfg)
     return cfg
 
@@ -298,6 +315,11 @@ def validate(cfg: Config) -> None:
             f"env_id {cfg.env_id!r} is not a Gymnasium id",
         ),
         (cfg.n_critics >= 1, "n_critics must be at least 1"),
+        (cfg.target_critics >= 1, "target_critics must be at least 1"),
+        (
+            cfg.target_critics <= cfg.n_critics,
+            f"target_critics must be at most n_critics ({cfg.n_critics}), got {cfg.target_critics}",
+        ),
         (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
         (cfg.total_steps >= 1, "total_steps must be positive"),
         (cfg.learning_starts >= 0, "learning_starts must be >= 0"),

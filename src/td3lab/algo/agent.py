@@ -31,7 +31,17 @@ OPTIMIZERS = ("actor_optimizer", "critic_optimizer")
 class TD3Agent:
     """Actor, N critics, their targets, their Adam optimizers and the update's counters."""
 
-    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, device: torch.device) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        obs_dim: int,
+        act_dim: int,
+        device: torch.device,
+        precision: str | None = None,
+        compile: bool | None = None,
+    ) -> None:
+        """`precision` and `compile` stand in for the config's where a resumed run keeps
+        the arithmetic it trained with (`Trainer.open_run`), whatever `auto` picks here."""
         self.cfg = cfg
         self.device = torch.device(device)
         self.act_dim = act_dim
@@ -57,11 +67,13 @@ class TD3Agent:
         self.actor_updates = 0
         self.has_critics = True  # False for an exported actor alone (no trained critics)
         self.stats = UpdateStats(self.device)
-        self.precision = fast.resolve_precision(cfg.precision, self.device)  # fp32 or bf16
+        # fp32 or bf16
+        self.precision = fast.resolve_precision(precision or cfg.precision, self.device)
         self._layers = policy_layers(self.actor)
         self._act = fast.acting(self._layers, cfg.network, self.device)
         self._compiled: fast.Compiled | None = None
-        if cfg.compile:
+        compile = cfg.compile if compile is None else compile
+        if compile:
             reason = fast.compiler_missing(self.device)
             if reason is None:
                 self._compiled = fast.Compiled(self.device)
@@ -106,25 +118,30 @@ class TD3Agent:
     def update(self, batch: Batch) -> None:
         """One critic update and, every `policy_delay` updates, one actor and target update."""
         noise = self.smoothing_noise(batch.obs.shape[0])
+        members = self.target_members()
         full = self.actor_update_due()
         if self._compiled is not None:
             try:
-                self._update_compiled(batch, noise, full)
+                self._update_compiled(batch, noise, members, full)
             except fast.CompileFailed as e:
                 warn_once(f"{e}; the update runs eagerly")
                 self._compiled = None
         if self._compiled is None:
-            self._update_eager(batch, noise, full)
+            self._update_eager(batch, noise, members, full)
         self.updates += 1
         self.stats.n_critic += 1
         if full:
             self.actor_updates += 1
             self.stats.n_actor += 1
 
-    def _update_eager(self, batch: Batch, noise: torch.Tensor | None, full: bool) -> None:
+    def _update_eager(
+        self, batch: Batch, noise: torch.Tensor | None, members: torch.Tensor | None, full: bool
+    ) -> None:
         sums = self.stats.sums
         with fast.autocast(self.precision, self.device):
-            stats = td3.update_critics(self.nets, self.cfg, batch, noise, self._minimize_critics)
+            stats = td3.update_critics(
+                self.nets, self.cfg, batch, noise, self._minimize_critics, members
+            )
             with torch.no_grad():
                 sums[:3] += stats
             if full:
@@ -134,7 +151,9 @@ class TD3Agent:
                 with torch.no_grad():
                     sums[3] += loss
 
-    def _update_compiled(self, batch: Batch, noise: torch.Tensor | None, full: bool) -> None:
+    def _update_compiled(
+        self, batch: Batch, noise: torch.Tensor | None, members: torch.Tensor | None, full: bool
+    ) -> None:
         compiled, sums = self._compiled, self.stats.sums
         critic_adam = fast.adam_state(self.critic_optimizer)
         if full:
@@ -145,12 +164,15 @@ class TD3Agent:
                 self.precision,
                 batch,
                 noise,
+                members,
                 critic_adam,
                 actor_adam,
                 sums,
             )
         else:
-            compiled.critic(self.nets, self.cfg, self.precision, batch, noise, critic_adam, sums)
+            compiled.critic(
+                self.nets, self.cfg, self.precision, batch, noise, members, critic_adam, sums
+            )
 
     def smoothing_noise(self, batch_size: int) -> torch.Tensor | None:
         """Standard normal draws for the target smoothing, drawn eagerly from the agent's
@@ -159,6 +181,16 @@ class TD3Agent:
             return None
         shape = (batch_size, self.act_dim)
         return torch.randn(shape, device=self.device, generator=self.generator)
+
+    def target_members(self) -> torch.Tensor | None:
+        """Which target critics this update's target takes the min over: `target_critics` of
+        the N, drawn without replacement from the agent's generator after the smoothing
+        noise (REDQ's in-target minimisation); None, drawing nothing, when it is all N."""
+        n, m = self.cfg.n_critics, self.cfg.target_critics
+        if m >= n:
+            return None
+        drawn = torch.randperm(n, device=self.device, generator=self.generator)[:m]
+        return torch.zeros(n, dtype=torch.bool, device=self.device).index_fill_(0, drawn, True)
 
     def networks(self) -> dict[str, nn.Module]:
         return {name: getattr(self, name) for name in NETWORKS}
@@ -208,11 +240,12 @@ class TD3Agent:
                 f" after {updates} updates",
             )
             check_generator(state["generator"], self.generator, "agent generator")
-            for name, stepped in (
-                ("actor_optimizer", actor_updates > 0),
-                ("critic_optimizer", updates > 0),
+            # One optimizer step per critic update; per actor update for the actor's.
+            for name, steps in (
+                ("actor_optimizer", actor_updates),
+                ("critic_optimizer", updates),
             ):
-                _check_optimizer(getattr(self, name), state[name], name, stepped)
+                _check_optimizer(getattr(self, name), state[name], name, steps)
             self.stats.check(state["stats"], updates, actor_updates, self.cfg)
 
     def load_state_dict(
@@ -320,9 +353,10 @@ def _optimizer_state(optimizer: torch.optim.Optimizer) -> dict[str, Any]:
     return {"param_groups": groups, **{str(i): dict(s) for i, s in sd["state"].items()}}
 
 
-def _check_optimizer(optimizer: torch.optim.Adam, state: Any, what: str, stepped: bool) -> None:
-    """Plain Adam with this config's lr, betas and eps, and a moment per parameter once it
-    has stepped; keys a torch version adds or drops aside."""
+def _check_optimizer(optimizer: torch.optim.Adam, state: Any, what: str, steps: int) -> None:
+    """Plain Adam with this config's lr, betas and eps, and, once it has taken its `steps`
+    steps, a moment per parameter: every parameter's step count `steps`, second moments
+    non-negative; keys a torch version adds or drops aside."""
     need(
         isinstance(state, dict) and "param_groups" in state,
         f"{what} is not Adam's state",
@@ -341,20 +375,31 @@ def _check_optimizer(optimizer: torch.optim.Adam, state: Any, what: str, stepped
         for key in ("lr", "betas", "eps"):
             need(g.get(key) == f[key], f"{what} {key} does not match this config")
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    indices = {str(i) for i in range(len(params))} if stepped else set()
+    indices = {str(i) for i in range(len(params))} if steps > 0 else set()
     need(
         set(state) - {"param_groups"} == indices,
         f"{what} has the wrong parameters' moments",
     )
     step = torch.zeros((), dtype=torch.float32)
+    # torch counts steps in a float32 tensor, one `+= 1` per step: exact up to 2**24, where
+    # adding 1 rounds back and the count stays.
+    count = float(min(steps, 2**24))
     for i in sorted(indices, key=int):
         moments = state[i]
         need(isinstance(moments, dict) and set(moments) == {"step", "exp_avg", "exp_avg_sq"},
               f"{what} parameter {i} is not Adam's")  # fmt: skip
         p = params[int(i)]
         _check_tensor(moments["step"], step, f"{what}.{i}.step")
+        need(
+            float(moments["step"]) == count,
+            f"{what}.{i}.step is {float(moments['step'])!r}, not the {steps} steps taken",
+        )
         for field in ("exp_avg", "exp_avg_sq"):
             _check_tensor(moments[field], p.detach().float(), f"{what}.{i}.{field}")
+        need(
+            bool((moments["exp_avg_sq"] >= 0).all()),
+            f"{what}.{i}.exp_avg_sq holds negative values (a mean of squares)",
+        )
 
 
 def _load_optimizer(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:

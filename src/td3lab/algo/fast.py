@@ -196,13 +196,14 @@ def critic_stage(
     precision: str,
     batch: td3.Batch,
     noise: torch.Tensor | None,
+    members: torch.Tensor | None,
     critic_adam: AdamState,
     sums: torch.Tensor,
 ) -> None:
     """A critic-only update, from the batch to the new weights and the logged sums."""
     minimize = backward_in_forward_dtypes(adam_minimize(critic_adam), precision)
     with autocast(precision, batch.obs.device):
-        stats = td3.update_critics(nets, cfg, batch, noise, minimize)
+        stats = td3.update_critics(nets, cfg, batch, noise, minimize, members)
     with torch.no_grad():
         sums[:3] += stats
 
@@ -213,12 +214,13 @@ def full_stage(
     precision: str,
     batch: td3.Batch,
     noise: torch.Tensor | None,
+    members: torch.Tensor | None,
     critic_adam: AdamState,
     actor_adam: AdamState,
     sums: torch.Tensor,
 ) -> None:
     """A critic update, then the actor update and the soft update of the targets."""
-    critic_stage(nets, cfg, precision, batch, noise, critic_adam, sums)
+    critic_stage(nets, cfg, precision, batch, noise, members, critic_adam, sums)
     minimize = backward_in_forward_dtypes(adam_minimize(actor_adam), precision)
     with autocast(precision, batch.obs.device):
         actor_loss = td3.update_actor_and_targets(nets, cfg, batch.obs, minimize)

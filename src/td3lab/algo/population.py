@@ -53,11 +53,15 @@ def update_critics(
     batch: Batch,
     noise: torch.Tensor | None,
     minimize: td3.Minimize,
+    members: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """One critic step of every agent; returns `[K, 3]`: loss, mean Q, disagreement."""
-    # Target: smoothed target action, min over all target critics, no bootstrap past a terminal.
+    # Target: smoothed target action, min over each agent's target critics drawn (all by
+    # default), no bootstrap past a terminal.
     with torch.no_grad():
-        y = td3.td_target(nets, scalars, batch.rewards, batch.next_obs, batch.terminated, noise)
+        y = td3.td_target(
+            nets, scalars, batch.rewards, batch.next_obs, batch.terminated, noise, members
+        )
 
     # Critics: each agent's sum over its critics of their mean squared errors to its y.
     q = nets.critics(batch.obs, batch.actions, batch_stats=True)  # [N, K, B]
@@ -105,13 +109,14 @@ def critic_stage(
     precision: str,
     batch: Batch,
     noise: torch.Tensor | None,
+    members: torch.Tensor | None,
     critic_adam: fast.AdamState,
     sums: torch.Tensor,
 ) -> None:
     """A critic-only update of every agent, with the logged sums `[K, 4]`."""
     minimize = fast.backward_in_forward_dtypes(fast.adam_minimize(critic_adam), precision)
     with fast.autocast(precision, batch.obs.device):
-        stats = update_critics(nets, scalars, batch, noise, minimize)
+        stats = update_critics(nets, scalars, batch, noise, minimize, members)
     with torch.no_grad():
         sums[:, :3] += stats
 
@@ -123,12 +128,13 @@ def full_stage(
     precision: str,
     batch: Batch,
     noise: torch.Tensor | None,
+    members: torch.Tensor | None,
     critic_adam: fast.AdamState,
     actor_adam: fast.AdamState,
     sums: torch.Tensor,
 ) -> None:
     """A critic update of every agent, then the actor updates and the soft updates."""
-    critic_stage(nets, scalars, precision, batch, noise, critic_adam, sums)
+    critic_stage(nets, scalars, precision, batch, noise, members, critic_adam, sums)
     minimize = fast.backward_in_forward_dtypes(fast.adam_minimize(actor_adam), precision)
     with fast.autocast(precision, batch.obs.device):
         losses = update_actor_and_targets(nets, taus, batch.obs, minimize)
@@ -277,6 +283,7 @@ class PopulationAgent:
     def update(self, batch: Batch) -> None:
         """One update of every agent on its own rows of `batch` (`[K, B, ·]`)."""
         noise = self._smoothing_noise(batch.obs.shape[1])
+        members = self._target_members()
         full = self.actor_update_due()
         args = (self.nets, self.scalars)
         critic_adam = self.critic_adam.state()
@@ -285,12 +292,12 @@ class PopulationAgent:
             try:
                 if full:
                     self._compiled.full(
-                        *args, self.taus, self.precision, batch, noise, critic_adam,
-                        actor_adam, self.sums,
+                        *args, self.taus, self.precision, batch, noise, members,
+                        critic_adam, actor_adam, self.sums,
                     )  # fmt: skip
                 else:
                     self._compiled.critic(
-                        *args, self.precision, batch, noise, critic_adam, self.sums
+                        *args, self.precision, batch, noise, members, critic_adam, self.sums
                     )
             except fast.CompileFailed as e:
                 warn_once(f"{e}; the update runs eagerly")
@@ -299,11 +306,11 @@ class PopulationAgent:
         if self._compiled is None:
             if full:
                 full_stage(
-                    *args, self.taus, self.precision, batch, noise, critic_adam, actor_adam,
-                    self.sums,
+                    *args, self.taus, self.precision, batch, noise, members, critic_adam,
+                    actor_adam, self.sums,
                 )  # fmt: skip
             else:
-                critic_stage(*args, self.precision, batch, noise, critic_adam, self.sums)
+                critic_stage(*args, self.precision, batch, noise, members, critic_adam, self.sums)
         self.updates += 1
         for agent in self.agents:
             agent.updates += 1
@@ -324,6 +331,13 @@ class PopulationAgent:
             for a in self.agents
         ]
         return torch.stack(draws)
+
+    def _target_members(self) -> torch.Tensor | None:
+        """Each agent's draw of its target critics, as it would draw them alone: `[N, K]`."""
+        draws = [a.target_members() for a in self.agents]
+        if all(d is None for d in draws):  # target_critics is shared: all or none draw
+            return None
+        return torch.stack(draws, dim=1)
 
     # ---------------------------------------------------------------- members
     def write_member(self, i: int) -> None:

@@ -41,16 +41,21 @@ def td_target(
     next_obs: torch.Tensor,
     terminated: torch.Tensor,
     noise: torch.Tensor | None,
+    members: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """y = r + γ (1 − terminated) min_i Q'_i(s', clip(μ'(s') + clip(σε, −c, c), −1, 1)),
-    with ε the standard normal draws `noise` (None: no smoothing)."""
+    """y = r + γ (1 − terminated) min_{i ∈ M} Q'_i(s', clip(μ'(s') + clip(σε, −c, c), −1, 1)),
+    with ε the standard normal draws `noise` (None: no smoothing) and M the critics that the
+    boolean mask `members` `[N]` marks (None: all N)."""
     next_actions = nets.actor_target(next_obs)
     if noise is not None:
         clip = cfg.target_noise_clip
         noise = (noise * cfg.target_policy_noise).clamp(-clip, clip)
         next_actions = (next_actions + noise).clamp(-1.0, 1.0)
-    target_q = nets.critics_target(next_obs, next_actions).min(dim=0).values
-    return rewards + cfg.gamma * (1.0 - terminated) * target_q
+    target_q = nets.critics_target(next_obs, next_actions)
+    if members is not None:
+        # A critic outside the drawn subset can never be the minimum.
+        target_q = target_q.masked_fill(~members.unsqueeze(-1), float("inf"))
+    return rewards + cfg.gamma * (1.0 - terminated) * target_q.min(dim=0).values
 
 
 def critic_loss(
@@ -82,11 +87,13 @@ def update_critics(
     batch: Batch,
     noise: torch.Tensor | None,
     minimize: Minimize,
+    members: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """One critic step; returns (loss, mean Q, critic disagreement) for the logs."""
-    # Target: smoothed target action, min over all target critics, no bootstrap past a terminal.
+    # Target: smoothed target action, min over the target critics drawn (all by default),
+    # no bootstrap past a terminal.
     with torch.no_grad():
-        y = td_target(nets, cfg, batch.rewards, batch.next_obs, batch.terminated, noise)
+        y = td_target(nets, cfg, batch.rewards, batch.next_obs, batch.terminated, noise, members)
 
     # Critics: sum over critics of each one's mean squared error to y (batch norm trains).
     loss, q = critic_loss(nets, batch.obs, batch.actions, y)

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from td3lab.cli import compare, report
-from td3lab.errors import RunFailed, UsageError
+from td3lab.errors import Diverged, RunFailed, UsageError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -71,7 +71,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "names a module to import (module:Env)",
     )
     p.add_argument("--seed", type=int)
-    p.add_argument("--total-steps", type=int)
+    p.add_argument(
+        "--total-steps",
+        type=int,
+        help="environment steps to train for; with --resume, a larger number extends the "
+        "run (exactly as if it had been asked for from the start)",
+    )
     p.add_argument("--device", help="cpu, cuda or auto")
     p.add_argument(
         "--set",
@@ -102,6 +107,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from td3lab.config import resolve, warnings_for
     from td3lab.runfolder.layout import lock_run
+    from td3lab.runfolder.paths import check_output_folder
     from td3lab.train.loop import Trainer
 
     if args.threads is not None:
@@ -110,13 +116,12 @@ def _train(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.resume is not None:
         given = [
-            f
-            for f in ("algo", "config", "seed", "total_steps", "device", "out")
-            if getattr(args, f) is not None
+            f for f in ("algo", "config", "seed", "device", "out") if getattr(args, f) is not None
         ] + (["set"] if args.sets else [])
         if given or args.force:
             raise UsageError(
-                "--resume takes its config from the run folder; drop the other options"
+                "--resume takes its config from the run folder (--total-steps aside, which "
+                "extends it); drop the other options"
             )
         runs = args.resume
         seen: dict[Path, Path] = {}
@@ -127,9 +132,17 @@ def _train(args: argparse.Namespace) -> int:
         if len(runs) > 1:
             return _train_population(runs, args)
         (run,) = runs
-        trainer = Trainer.resume(run, progress=not args.no_progress, env_id=args.env_id)
+        trainer = Trainer.resume(
+            run, progress=not args.no_progress, env_id=args.env_id, total_steps=args.total_steps
+        )
         for note in trainer.notes:
             print(f"td3lab: warning: {note}", file=sys.stderr)
+        if trainer.extended_from is not None:
+            print(
+                f"td3lab: extending {run} from {trainer.extended_from:,} to "
+                f"{trainer.cfg.total_steps:,} steps",
+                file=sys.stderr,
+            )
         if trainer.step >= trainer.cfg.total_steps:
             trainer.complete()
             print(f"td3lab: {run} already finished ({trainer.step} steps)", file=sys.stderr)
@@ -146,8 +159,7 @@ def _train(args: argparse.Namespace) -> int:
             device=args.device,
         )
         out = args.out or Path("runs") / f"{cfg.algo}-{cfg.env_id}-s{cfg.seed}"
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"--out {out} exists and is not a folder")
+        check_output_folder(out, force=args.force)
         if out.is_dir() and any(out.iterdir()) and not args.force:
             raise UsageError(
                 f"run folder {out} already exists; use --resume {out} to carry on "
@@ -176,6 +188,9 @@ def _run(job: Any, trainers: list[Any], saved: str, resume: str) -> int:
     except RunFailed as e:
         print(f"td3lab: error: {e}", file=sys.stderr)
         return 1
+    except Diverged as e:  # run.json says diverged; its last checkpoint is finite
+        print(f"td3lab: error: {e}", file=sys.stderr)
+        return 3
     except Interrupted as e:
         print(
             f"td3lab: stopped at step {e.step}; {saved}, resume with "
@@ -194,10 +209,18 @@ def _train_population(runs: list[Path], args: argparse.Namespace) -> int:
     for run in runs:
         if not run.is_dir():
             raise UsageError(f"{run} is not a run folder")
-    population = Population.resume(runs, progress=not args.no_progress, env_id=args.env_id)
+    population = Population.resume(
+        runs, progress=not args.no_progress, env_id=args.env_id, total_steps=args.total_steps
+    )
     for note in population.notes:
         print(f"td3lab: warning: {note}", file=sys.stderr)
     names = ", ".join(str(r) for r in runs)
+    extended = population.members[0].extended_from
+    if extended is not None:
+        print(
+            f"td3lab: extending {names} from {extended:,} to {population.cfg.total_steps:,} steps",
+            file=sys.stderr,
+        )
     if population.step >= population.cfg.total_steps:
         population.complete()
         print(f"td3lab: {names} already finished ({population.step} steps)", file=sys.stderr)
@@ -354,6 +377,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
+    from td3lab.runfolder.paths import refuse_run_files
     from td3lab.train.policies import load_agent, policy_file
     from td3lab.train.record import record_video
 
@@ -361,6 +385,7 @@ def _record(args: argparse.Namespace) -> int:
         raise UsageError("--episodes must be at least 1")
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; name a .mp4 or .gif file")
+    refuse_run_files([args.out, args.out.with_name(args.out.name + ".json")])
     cfg, agent, _ = load_agent(policy_file(args.run, args.checkpoint), env_id=args.env_id)
     result = record_video(
         agent,
@@ -376,6 +401,7 @@ def _record(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from td3lab.runfolder.paths import refuse_run_files
     from td3lab.train.envs import make_env
     from td3lab.train.policies import export_policy, load_agent, policy_file
 
@@ -383,6 +409,7 @@ def _export(args: argparse.Namespace) -> int:
         raise UsageError("--out must end in .safetensors")
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; name a .safetensors file")
+    refuse_run_files([args.out, args.out.with_suffix(".json")])
     cfg, agent, _ = load_agent(policy_file(args.run, args.checkpoint), env_id=args.env_id)
     env = make_env(cfg.env_id)
     low, high = env.action_space.low.tolist(), env.action_space.high.tolist()

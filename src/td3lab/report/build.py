@@ -18,6 +18,8 @@ from td3lab.report.metrics import (
     PAPER_FIGURE,
     STABILITY_LOWEST,
     STABILITY_WORDS,
+    STANDS_RETURN,
+    STANDS_TRUNCATED,
     TRAIN_LAST,
     Aggregate,
     GroupMetrics,
@@ -30,8 +32,9 @@ from td3lab.report.metrics import (
 )
 from td3lab.report.runs import Run, find_runs, group_runs, load_run
 from td3lab.report.stats import probability_of_improvement_ci
-from td3lab.report.summary import folder_label, label_root, write_summary
-from td3lab.runfolder.files import atomic_write_bytes, atomic_write_text
+from td3lab.report.summary import SUMMARY_FILES, folder_label, label_root, write_summary
+from td3lab.runfolder.files import atomic_folder, atomic_write_bytes, atomic_write_text
+from td3lab.runfolder.paths import check_output_folder
 from td3lab.text import duration
 
 
@@ -160,18 +163,17 @@ def build_report(
     threshold: float | str | None = "auto",
     reps: int = 2000,
 ) -> ReportResult:
-    """Write report.md, report.html and the figures into `out` (see `analyse`)."""
-    a = analyse(paths, window, threshold)
+    """Write report.md, report.html and the figures into `out` (see `analyse`), whole or
+    not at all: into a temporary folder beside it, which then takes its place."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    _check_out(out)
+    a = analyse(paths, window, threshold)
 
     doc = Document("td3lab report")
     images: dict[str, bytes] = {}
     root = label_root(paths)
     unfinished = [
-        f"{folder_label(m.run.path, root)}: {m.run.state}, "
+        f"{folder_label(m.run.path, root)}: {m.run.state_text}, "
         f"{m.run.steps_done:,}/{_steps(m.run.total_steps)} steps"
         for gm in a.metrics
         for m in gm.runs
@@ -188,17 +190,50 @@ def build_report(
     _figures(doc, images, used, a.metrics, a.envs, a.thresholds, window, reps, colors)
     _definitions(doc, window)
 
-    written = []
-    for name, data in images.items():
-        atomic_write_bytes(out / name, data)
-        written.append(out / name)
-    summary = write_summary(out, a.metrics, root, a.thresholds)
-    md, page = out / "report.md", out / "report.html"
-    atomic_write_text(md, doc.markdown())
-    atomic_write_text(page, doc.html(images))
+    # Through a link to an earlier report, the folder it names is the one replaced.
+    target = out.resolve()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_folder(target) as tmp:
+        for name, data in images.items():
+            atomic_write_bytes(tmp / name, data)
+        summary = [out / p.name for p in write_summary(tmp, a.metrics, root, a.thresholds)]
+        atomic_write_text(tmp / MARKDOWN, doc.markdown())
+        atomic_write_text(tmp / HTML, doc.html(images))
     return ReportResult(
-        md, page, written, len(a.runs), len(a.metrics), unfinished, a.warnings, summary
+        out / MARKDOWN,
+        out / HTML,
+        [out / name for name in images],
+        len(a.runs),
+        len(a.metrics),
+        unfinished,
+        a.warnings,
+        summary,
     )
+
+
+MARKDOWN, HTML = "report.md", "report.html"
+
+
+def _is_report_file(path: Path) -> bool:
+    """A file an earlier report wrote (or a temporary one a killed report left)."""
+    name = path.name
+    ours = name in (MARKDOWN, HTML, *SUMMARY_FILES) or name.endswith(".png")
+    stale = name.startswith(".") and name.endswith(".tmp")
+    return (ours or stale) and path.is_file() and not path.is_symlink()
+
+
+def _check_out(out: Path) -> None:
+    """The report replaces its folder whole, so `out` must be a new folder or an earlier
+    report's: never a run folder's own file, nor a folder holding anything else (a run
+    folder, the runs themselves, the user's notes), which the replacement would delete."""
+    check_output_folder(out)
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir() if not _is_report_file(p))
+        if foreign:
+            raise UsageError(
+                f"--out {out} holds {foreign[0]}, which no report writes; a report replaces "
+                "its folder whole: name a new folder or an earlier report's"
+            )
 
 
 def _steps(n: int | None) -> str:
@@ -260,6 +295,7 @@ def _at_a_glance(
         # Reaching is of the training mean (as gymnasium defines solved), not of one
         # evaluation: a run whose evaluations touch the threshold may not count.
         header += [] if t is None else [f"seeds reaching {t:g} ({TRAIN_LAST}-episode train mean)"]
+        header += [f"episodes ended by the time limit, last {LAST_FRACTION:.0%}"]
         header += ["paper's Table 2 reward"] if paper else []
         rows = []
         for gm, ag in ranked:
@@ -273,6 +309,7 @@ def _at_a_glance(
                 _summary(gm.train_last, gm.n_seeds),
             ]
             row += [] if t is None else [f"{reached}/{gm.n_seeds}"]
+            row.append(_truncated_cell(gm))
             if paper:
                 row.append(_paper_cell(gm, 0))
             rows.append(row)
@@ -303,6 +340,18 @@ def _at_a_glance(
                 )
             )
         doc.para(text)
+        standing = [gm for gm, _ in pairs if gm.n_standing]
+        if standing and t is not None:
+            doc.para(
+                "Standing, not walking: "
+                + "; ".join(
+                    f"{gm.group.label} in {gm.n_standing} of {gm.n_seeds} seeds" for gm in standing
+                )
+                + f". In those runs most evaluation episodes of the last {LAST_FRACTION:.0%} "
+                f"of training ended by the time limit, with a mean return below "
+                f"{STANDS_RETURN * t:g}: the policy keeps its balance and goes nowhere, so a "
+                "steady return there is no sign of a good policy."
+            )
         name = _unique(f"compare_steps{_env_suffix(env, a.envs)}.png", used)
         env_metrics = [gm for gm, _ in pairs]
         images[name], marked = figures.comparison_figure(env_metrics, t, reps, "steps", colors)
@@ -315,6 +364,12 @@ def _at_a_glance(
                 "; the markers on the right edge are the paper's Table 2 values." if marked else "."
             ),
         )
+
+
+def _truncated_cell(gm: GroupMetrics) -> str:
+    """The mean share of time-limit endings, and how many seeds stand, where any does."""
+    cell = _summary(gm.truncated_late, gm.n_seeds, fmt=lambda x: _num(x, 2))
+    return cell + (f" ({gm.n_standing}/{gm.n_seeds} stand)" if gm.n_standing else "")
 
 
 def _runs_table(doc: Document, metrics: list[GroupMetrics], root: Path | None) -> None:
@@ -383,7 +438,7 @@ def _table2(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> Non
                 _summary(gm.train_last, gm.n_seeds),
                 _summary(gm.eval_std_late, gm.n_seeds),
                 _summary(gm.max_drop, gm.n_seeds),
-                gm.stability,
+                gm.stability + (" (stands)" if gm.stands else ""),
                 _paper_cell(gm, 0),
                 _paper_cell(gm, 1),
             ]
@@ -587,6 +642,23 @@ def _figures(doc, images, used, metrics, envs, thresholds, window, reps, colors)
             "seeds (interpolated over the time span every seed of a group covers). Against "
             "environment steps: At a glance.",
         )
+    for env in envs:
+        png = figures.truncated_figure(
+            [gm for gm in metrics if gm.group.env_id == env], reps, colors
+        )
+        if png is None:
+            continue
+        doc.heading(2, "Episodes ended by the time limit" + ("" if len(envs) == 1 else f" ({env})"))
+        name = _unique(f"truncated{_env_suffix(env, envs)}.png", used)
+        images[name] = png
+        doc.image(
+            name,
+            "Share of evaluation episodes ended by the time limit",
+            "At each evaluation, the share of its episodes that the time limit ended (Gymnasium's "
+            "`truncated`) rather than a terminal state (a fall, or the end of the course); mean "
+            "over seeds with a 95% bootstrap band. A walker that stands runs out the clock at a "
+            "low return.",
+        )
     doc.heading(2, "Overestimation and critic disagreement")
     name = _unique("overestimation.png", used)
     images[name] = figures.overestimation_figure(metrics, reps)
@@ -640,6 +712,12 @@ def _definitions(doc: Document, window: int) -> None:
             "**Stability word** from the group means, relative to the scale (the solved "
             "threshold if positive, else the 5–95 percentile spread of all training returns): "
             f"{words}; otherwise {STABILITY_LOWEST}.",
+            "**Ended by the time limit**: mean `truncated_fraction` (the share of an "
+            "evaluation's episodes that the time limit cut, rather than a terminal state) over "
+            f"the evaluations after {late} of the steps. A run **stands** when that share is "
+            f"over {STANDS_TRUNCATED:.0%} and those evaluations' mean return is below "
+            f"{STANDS_RETURN:.0%} of the threshold; a group's stability word says "
+            '"(stands)" when most of its seeds stand.',
             "**Steps / time to threshold**: `step` and `wall_time` of the first episode at "
             f"which the mean of the last {TRAIN_LAST} training returns (a full window) is ≥ the "
             "threshold.",

@@ -252,6 +252,45 @@ def comparison_figure(
     return _png(fig), paper_drawn
 
 
+def truncated_figure(
+    metrics: list[GroupMetrics], reps: int, colors: dict[str, tuple] | None = None
+) -> bytes | None:
+    """Per group, against environment steps: the share of evaluation episodes that ended by
+    the time limit (a walker that stands runs out the clock; one that falls or finishes
+    terminates). None when no run's evaluations record it (runs of an older td3lab)."""
+    colors = colors or group_colors(metrics)
+    fig = Figure(figsize=(10, 4))
+    ax = fig.add_subplot()
+    drawn = False
+    for gm in metrics:
+        pairs = [
+            (e["step"][ok], e["truncated_fraction"][ok])
+            for e in (m.run.evals for m in gm.runs)
+            if (ok := np.isfinite(e["truncated_fraction"])).any()
+        ]
+        if not pairs:
+            continue
+        x, ys = align_on_x(pairs)
+        if x.size:
+            label = _wrap(f"{gm.group.label} ({ys.shape[0]} seed(s))", LEGEND_CHARS)
+            _band(ax, x, ys, colors[gm.group.label], label, reps)
+            drawn = True
+    if not drawn:
+        return None
+    _steps_axis(ax)
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_ylabel("share of episodes ended\nby the time limit")
+    ax.set_title(
+        "Evaluation episodes that ran out the clock (standing, or walking too slowly)\n"
+        "(line: mean over seeds; band: 95% bootstrap CI of the mean, 3+ seeds)",
+        fontsize=11,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0)
+    fig.tight_layout()
+    return _png(fig)
+
+
 def _on_common_time(
     pairs: list[tuple[np.ndarray, np.ndarray]], points: int = 200
 ) -> tuple[np.ndarray, np.ndarray]:

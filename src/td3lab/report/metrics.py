@@ -26,6 +26,13 @@ STABILITY_WORDS = (
 )
 STABILITY_LOWEST = "Low"
 
+# A run "stands" when, in the last 20% of training, most of its evaluation episodes end by
+# the time limit (truncated, not terminated) and their mean return is below this fraction
+# of the solved threshold: it keeps its balance and goes nowhere, which a steady return
+# would otherwise call stable. A group stands when most of its seeds do.
+STANDS_TRUNCATED = 0.5
+STANDS_RETURN = 0.5
+
 # The paper's own Table 2 (BipedalWalker-v3): average reward, stability, training time.
 PAPER_ENV = "BipedalWalker-v3"
 PAPER_TABLE2 = {
@@ -81,11 +88,13 @@ class RunMetrics:
     overestimation: float
     overestimation_min: float
     critic_disagreement: float
+    truncated_late: float  # mean share of time-limit endings in the last 20%'s evaluations
+    stands: bool
 
 
 def _status_float(run: Run, key: str) -> float:
-    value = run.status.get(key)
-    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else NAN
+    value = run.status.number(key)
+    return NAN if value is None else value
 
 
 def _finite_mean(x: np.ndarray) -> float:
@@ -103,8 +112,10 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
     tail = returns[-TRAIN_LAST:]
 
     # "The last 20% of training": evaluations after 80% of the steps reached so far.
-    late = evals[ev["step"] > (1.0 - LAST_FRACTION) * run.steps_done]
+    is_late = ev["step"] > (1.0 - LAST_FRACTION) * run.steps_done
+    late = evals[is_late]
     late_std = float(np.std(late)) if late.size >= 2 else NAN
+    truncated_late = _finite_mean(ev["truncated_fraction"][is_late])
 
     wall = _status_float(run, "wall_time")
     if not np.isfinite(wall):
@@ -137,7 +148,7 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
         wall_time=wall,
         steps_per_s=steps_per_s,
         updates_per_s=updates_per_s,
-        device=str(run.status.get("device", "?")),
+        device=run.status.text("device") or "?",
         reach_episode=reach,
         reach_step=float(ep["step"][reach]) if reach is not None else None,
         reach_time=float(ep["wall_time"][reach]) if reach is not None else None,
@@ -145,7 +156,18 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
         overestimation=_finite_mean(bias),
         overestimation_min=_finite_mean(bias_min),
         critic_disagreement=_finite_mean(tr["critic_disagreement"]) if run.n_critics > 1 else NAN,
+        truncated_late=truncated_late,
+        stands=stands(truncated_late, float(np.mean(late)) if late.size else NAN, threshold),
     )
+
+
+def stands(truncated_late: float, return_late: float, threshold: float | None) -> bool:
+    """Whether late evaluations mostly end by the time limit far below the threshold."""
+    if threshold is None or threshold <= 0:
+        return False  # nothing to be far below (Pendulum's episodes all end by the clock)
+    return bool(
+        truncated_late > STANDS_TRUNCATED and return_late < STANDS_RETURN * threshold
+    )  # NaN compares False: unmeasured is not standing
 
 
 @dataclass
@@ -187,10 +209,19 @@ class GroupMetrics:
     overestimation: Summary
     overestimation_min: Summary
     critic_disagreement: Summary
+    truncated_late: Summary
 
     @property
     def n_seeds(self) -> int:
         return len(self.runs)
+
+    @property
+    def n_standing(self) -> int:
+        return sum(m.stands for m in self.runs)
+
+    @property
+    def stands(self) -> bool:
+        return self.n_standing > self.n_seeds / 2
 
     @property
     def n_finished(self) -> int:
@@ -260,6 +291,7 @@ def group_metrics(group: Group, window: int, threshold: float | None, scale: flo
         overestimation=Summary.of([m.overestimation for m in ms]),
         overestimation_min=Summary.of([m.overestimation_min for m in ms]),
         critic_disagreement=Summary.of([m.critic_disagreement for m in ms]),
+        truncated_late=Summary.of([m.truncated_late for m in ms]),
     )
 
 

@@ -18,6 +18,11 @@ from td3lab.runfolder.files import read_csv
 # Config fields that never make two runs belong to different groups: seed is what a group
 # is taken over, and algo is already the first part of the group key.
 _NOT_GRID = {"seed", "algo"}
+# Columns a row may leave empty (one critic; no actor update yet), which read as NaN.
+# Columns added to a log after runs were written without them: a run folder from before
+# has none (read as NaN), or empty cells in the rows it wrote before it resumed.
+_ADDED_LATER = {"truncated_fraction"}
+_MAY_BE_EMPTY = {"actor_loss", "critic_disagreement", *_ADDED_LATER}
 
 
 @dataclass
@@ -31,6 +36,7 @@ class Run:
     evals: dict[str, np.ndarray]
     train: dict[str, np.ndarray]
     warnings: list[str] = field(default_factory=list)
+    diverged_at: int | None = None  # the step where the run diverged (`diverged_step`)
 
     @property
     def algo(self) -> str:
@@ -55,19 +61,32 @@ class Run:
 
     @property
     def steps_done(self) -> int:
-        """Steps reached: run.json's count, else the latest step any CSV has seen."""
+        """Steps reached: run.json's count, else the latest step any CSV has seen; for a run
+        that diverged, no further than where it did."""
         if self.status.steps_done is not None:
-            return self.status.steps_done
-        last = [t["step"][-1] for t in (self.episodes, self.evals, self.train) if t["step"].size]
-        return int(max(last)) if last else 0
+            done = self.status.steps_done
+        else:
+            tables = (self.episodes, self.evals, self.train)
+            last = [t["step"][-1] for t in tables if t["step"].size]
+            done = int(max(last)) if last else 0
+        return done if self.diverged_at is None else min(done, self.diverged_at)
 
     @property
     def state(self) -> str:
-        return self.status.state
+        return "diverged" if self.diverged_at is not None else self.status.state
+
+    @property
+    def state_text(self) -> str:
+        """The state, and for a run that diverged where and why."""
+        if self.diverged_at is None:
+            return self.state
+        reason = self.status.text("reason") if self.status.state == "diverged" else None
+        why = reason or "its CSVs hold NaN or infinite values from there on"
+        return f"diverged at step {self.diverged_at:,} ({why})"
 
     @property
     def finished(self) -> bool:
-        return self.status.finished(self.config.get("total_steps"))
+        return self.diverged_at is None and self.status.finished(self.config.get("total_steps"))
 
 
 @dataclass
@@ -150,7 +169,7 @@ def _read_table(path: Path, header: list[str]) -> dict[str, np.ndarray]:
         if None in row:
             raise UsageError(f"{path}: line {line} has more fields than the header")
         for key in header:
-            cell = row[key]
+            cell = row.get(key, "") if key in _ADDED_LATER else row[key]
             if cell is None:
                 raise UsageError(f"{path}: line {line} has fewer fields than the header")
             try:
@@ -163,7 +182,7 @@ def _read_table(path: Path, header: list[str]) -> dict[str, np.ndarray]:
 
 
 def _check_header(path: Path, got: list[str | None], want: list[str]) -> None:
-    missing = [k for k in want if k not in got]
+    missing = [k for k in want if k not in got and k not in _ADDED_LATER]
     if missing:
         raise UsageError(
             f"{path}: header lacks column(s) {', '.join(missing)} (is this a td3lab run folder?)"
@@ -182,13 +201,40 @@ def load_run(path: Path) -> Run:
     # run.json only adds status and timing, so a broken one costs those, not the report.
     status = layout.read_status(path)
     warnings = [f"{path.name}: {status.problem}; treated as unfinished"] if status.problem else []
+    tables = {name: _read_table(layout.log_path(path, name), h) for name, h in layout.LOGS.items()}
+    diverged_at, tables = diverged_step(status, tables)
+    if diverged_at is not None and status.state != "diverged":
+        warnings.append(
+            f"{path.name}: its CSVs hold NaN or infinite values from step {diverged_at:,} on "
+            "(written by a td3lab that did not stop a diverging run); shown as diverged there"
+        )
     return Run(
-        path=path,
-        config=config,
-        status=status,
-        **{name: _read_table(layout.log_path(path, name), h) for name, h in layout.LOGS.items()},
-        warnings=warnings,
-    )
+        path=path, config=config, status=status, **tables, warnings=warnings,
+        diverged_at=diverged_at,
+    )  # fmt: skip
+
+
+def diverged_step(
+    status: layout.Status, tables: dict[str, dict[str, np.ndarray]]
+) -> tuple[int | None, dict[str, dict[str, np.ndarray]]]:
+    """Where a run diverged, and its tables up to there: run.json's `diverged_at_step`, or
+    for a folder an older td3lab wrote on through a divergence, the step of the first row
+    holding a NaN or infinite value (an empty cell reads as NaN, but no cell is empty in
+    any row from that step on: all of them are cut)."""
+    at = status.count("diverged_at_step") if status.state == "diverged" else None
+    for name, table in tables.items():
+        always = [k for k in layout.LOGS[name] if k not in _MAY_BE_EMPTY]
+        finite = np.isfinite(np.stack([table[k] for k in always], axis=1)).all(axis=1)
+        rows = np.flatnonzero(~finite)
+        if rows.size:
+            step = int(table["step"][rows[0]])
+            at = step if at is None else min(at, step)
+    if at is None or status.state == "diverged":
+        return at, tables
+    cut = {
+        name: {k: v[table["step"] < at] for k, v in table.items()} for name, table in tables.items()
+    }
+    return at, cut
 
 
 def _flatten(d: dict[str, Any]) -> dict[str, str]:

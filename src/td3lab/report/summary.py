@@ -24,9 +24,12 @@ from td3lab.runfolder.files import atomic_write_text
 # its running peak (the "High" stability word's bound on the largest drop).
 COLLAPSE_FRACTION = 0.2
 
+SUMMARY_FILES = ("summary.csv", "summary.json")
+
 COLUMNS = (
     "group", "algo", "env_id", "seed", "folder", "status", "steps_done", "total_steps",
     "final_eval_return", "final_eval_step", "best_eval_return", "best_eval_step",
+    "final_eval_truncated_fraction", "truncated_fraction_last_20pct", "stands",
     "train_return_last_100", "train_episodes", "threshold", "first_step_at_threshold",
     "collapses", "largest_drop", "wall_time_s", "steps_per_s", "updates_per_s", "device",
     "device_name", "cpu_cores", "precision", "compiled", "population", "torch_version",
@@ -38,7 +41,8 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float
     run, status, ev = m.run, m.run.status, m.run.evals
     best = int(np.argmax(ev["return_mean"])) if ev["return_mean"].size else None
     scale = gm.scale
-    population = status.get("population")
+    # Typed reads: a hand-edited run.json's value of the wrong type is unknown (empty).
+    population = status.names("population")
     return {
         "group": gm.group.label,
         "algo": run.algo,
@@ -52,6 +56,11 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float
         "final_eval_step": int(ev["step"][-1]) if ev["step"].size else None,
         "best_eval_return": _f(ev["return_mean"][best]) if best is not None else None,
         "best_eval_step": int(ev["step"][best]) if best is not None else None,
+        "final_eval_truncated_fraction": _f(ev["truncated_fraction"][-1])
+        if ev["truncated_fraction"].size
+        else None,
+        "truncated_fraction_last_20pct": _f(m.truncated_late),
+        "stands": m.stands,
         "train_return_last_100": _f(m.train_last),
         "train_episodes": int(run.episodes["return"].size),
         "threshold": threshold,
@@ -63,15 +72,15 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float
         "wall_time_s": _f(m.wall_time),
         "steps_per_s": _f(m.steps_per_s),
         "updates_per_s": _f(m.updates_per_s),
-        "device": status.get("device"),
-        "device_name": status.get("device_name"),
-        "cpu_cores": status.get("cpu_cores"),
-        "precision": status.get("precision"),
-        "compiled": status.get("compiled"),
-        "population": len(population) if isinstance(population, list) else 1,
-        "torch_version": status.get("torch_version"),
-        "td3lab_version": status.get("td3lab_version"),
-        "td3lab_commit": status.get("td3lab_commit"),
+        "device": status.text("device"),
+        "device_name": status.text("device_name"),
+        "cpu_cores": status.count("cpu_cores"),
+        "precision": status.text("precision"),
+        "compiled": status.flag("compiled"),
+        "population": len(population) if population else 1,
+        "torch_version": status.text("torch_version"),
+        "td3lab_version": status.text("td3lab_version"),
+        "td3lab_commit": status.text("td3lab_commit"),
     }
 
 
@@ -102,7 +111,7 @@ def write_summary(
     writer.writeheader()
     for row in rows:
         writer.writerow({k: "" if v is None else v for k, v in row.items()})
-    csv_path, json_path = out / "summary.csv", out / "summary.json"
+    csv_path, json_path = (out / name for name in SUMMARY_FILES)
     atomic_write_text(csv_path, buf.getvalue())
     document = {
         "generated": date.today().isoformat(),
@@ -124,12 +133,8 @@ def total_wall_time(metrics: list[GroupMetrics]) -> float | None:
     total = 0.0
     for gm in metrics:
         for m in gm.runs:
-            population = m.run.status.get("population")
-            key = (
-                (str(m.run.path.parent), *population)
-                if isinstance(population, list)
-                else (str(m.run.path),)
-            )
+            population = m.run.status.names("population")
+            key = (str(m.run.path.parent), *population) if population else (str(m.run.path),)
             if key in seen or not math.isfinite(m.wall_time):
                 continue
             seen.add(key)

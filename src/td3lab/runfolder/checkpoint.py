@@ -32,6 +32,7 @@ from safetensors.torch import save_file
 
 from td3lab.config import Config, from_dict
 from td3lab.errors import UsageError
+from td3lab.runfolder import layout
 from td3lab.runfolder.files import atomic_path
 
 FORMAT = "td3lab-checkpoint-3"
@@ -43,6 +44,20 @@ OLD_FORMATS = (
     "td3lab-exported-actor-1",
 )  # fmt: skip
 HASH_KEY = "sha256"
+# Every td3lab format's name: its kind, then its number. The format of each kind that this
+# version reads, to tell a file of an earlier or a later td3lab from a foreign one.
+FORMAT_NAME = re.compile(r"^td3lab-(checkpoint|policy|exported-actor)-(\d+)$")
+CURRENT = {
+    m.group(1): int(m.group(2))
+    for m in map(FORMAT_NAME.match, (FORMAT, POLICY_FORMAT, EXPORT_FORMAT))
+    if m
+}
+KIND_NOUNS = {
+    "checkpoint": "checkpoint",
+    "policy": "policy file",
+    "exported-actor": "exported actor",
+}
+MAX_HEADER = 100 * 2**20  # bytes: far more than any td3lab header
 
 
 class DamagedFile(UsageError):
@@ -109,7 +124,7 @@ def header_format(path: Path) -> str | None:
     try:
         with open(path, "rb") as f:
             (size,) = struct.unpack("<Q", f.read(8))
-            if size > 100 * 2**20:
+            if size > MAX_HEADER:
                 return None
             header = json.loads(f.read(size))
         return header.get("__metadata__", {}).get("format")
@@ -117,9 +132,58 @@ def header_format(path: Path) -> str | None:
         return None
 
 
+def cut_in_header(path: Path) -> bool:
+    """Whether the file is the start of a safetensors file that ends inside its header:
+    shorter than the header's 8-byte length, or than the header that length announces, and
+    what there is of that header is the ASCII start of a JSON object, as td3lab writes it.
+    A whole file of another kind (a pickle, a `torch.save` zip, random bytes) is none of
+    these: its first 8 bytes announce no such header, or what follows is binary."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:  # the missing bytes are the length's high ones: it could fit
+                return int.from_bytes(head, "little") <= MAX_HEADER
+            size = int.from_bytes(head, "little")
+            start = f.read(min(size, MAX_HEADER))
+    except OSError:
+        return False
+    return (
+        2 <= size <= MAX_HEADER
+        and len(start) < size
+        and (not start or start[:1] == b"{")
+        and all(32 <= b < 127 for b in start)
+    )
+
+
+def in_a_run(path: Path) -> bool:
+    """Whether `path` has a checkpoint's name in a run folder's checkpoints: a file only
+    td3lab writes there, so one that is cut short is a damaged copy, never a foreign file."""
+    path = Path(path)
+    return (
+        layout.checkpoint_step(path.name) is not None
+        and path.parent.name == layout.CHECKPOINTS
+        and layout.is_run_folder(path.parent.parent)
+    )
+
+
+def wrong_format(path: Path, found: Any, formats: tuple[str, ...]) -> str:
+    """Why a readable safetensors file of format `found` is refused, where `formats` are read."""
+    m = FORMAT_NAME.match(found) if isinstance(found, str) else None
+    current = CURRENT.get(m.group(1)) if m else None
+    if m is None or current is None or int(m.group(2)) <= current:
+        return f"{path} is not a td3lab checkpoint (format {found!r})"
+    # A td3lab newer than this one: say so, rather than call it a foreign file.
+    return (
+        f"{path} is a td3lab {KIND_NOUNS[m.group(1)]} of format {int(m.group(2))}; this "
+        f"td3lab reads format {current}: a newer td3lab wrote it, use that one to read it"
+    )
+
+
 def read(path: Path, formats: tuple[str, ...] = (FORMAT, POLICY_FORMAT)) -> Loaded:
     """Read a td3lab safetensors file and check its content hash; anything else is one
-    clear UsageError (a DamagedFile for a td3lab file that is not as it was written)."""
+    clear UsageError (a DamagedFile for a td3lab file that is not as it was written: its
+    hash fails, its header is whole and its data is not, or it is a run's checkpoint cut
+    short anywhere in its header, down to an empty file)."""
     path = Path(path)
     if path.is_dir():
         raise UsageError(f"{path} is a folder, not a checkpoint file")
@@ -131,7 +195,7 @@ def read(path: Path, formats: tuple[str, ...] = (FORMAT, POLICY_FORMAT)) -> Load
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # noqa: BLE001 - any parse failure of a foreign file is the user's
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        if header_format(path) in formats:
+        if header_format(path) in formats or (in_a_run(path) and cut_in_header(path)):
             raise DamagedFile(f"{path} is damaged: cut short or corrupted ({first})") from None
         raise UsageError(f"{path} is not a readable td3lab checkpoint ({first})") from None
     found = metadata.get("format")
@@ -141,7 +205,7 @@ def read(path: Path, formats: tuple[str, ...] = (FORMAT, POLICY_FORMAT)) -> Load
             f"{' and '.join(formats)} only: train again, or use the td3lab that wrote it"
         )
     if found not in formats:
-        raise UsageError(f"{path} is not a td3lab checkpoint (format {found!r})")
+        raise UsageError(wrong_format(path, found, formats))
     if metadata.get(HASH_KEY) != content_hash(tensors, metadata):
         raise DamagedFile(f"{path} is damaged: its content does not match its SHA-256")
     return Loaded(path, tensors, metadata)

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
+import errno
 import io
 import json
 import os
+import shutil
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -34,6 +37,58 @@ def atomic_path(path: Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_folder(path: Path) -> Iterator[Path]:
+    """A temporary folder beside `path` to fill; on success it takes `path`'s place whole,
+    an existing folder there being exchanged with it in one rename and then removed; on
+    any failure it is removed. A kill at any moment leaves at `path` either the old folder
+    or the new one (and perhaps a hidden `.NAME.*.new` folder beside it). Not `.tmp`: a
+    run folder's resume removes its `.*.tmp` files, and a report may lie in one."""
+    path = Path(path)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".new"))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o755)  # mkdtemp's 0700 would hide the report from other users
+        _fsync_folder(tmp)
+        if os.path.lexists(path):
+            _exchange(tmp, path)
+            shutil.rmtree(tmp)  # the old folder, now under the temporary name
+        else:
+            os.rename(tmp, path)
+        _fsync_folder(path.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _fsync_folder(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _exchange(a: Path, b: Path) -> None:
+    """Swap the names of two folders in one step: Linux's renameat2(RENAME_EXCHANGE).
+    Where the system or the filesystem lacks it, three renames, `b` briefly absent."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        renameat2 = None
+    if renameat2 is not None:
+        at_fdcwd, rename_exchange = -100, 2
+        if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+            return
+        err = ctypes.get_errno()
+        if err not in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+            raise OSError(err, os.strerror(err), str(b))
+    aside = a.with_name(a.name + ".old")
+    os.rename(b, aside)
+    os.rename(a, b)
+    os.rename(aside, a)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import re
 import shlex
 import time
@@ -42,7 +43,12 @@ LOGS: dict[str, list[str]] = {
         "updates_per_s", "wall_time",
     ],
 }  # fmt: skip
-STATUSES = ("running", "finished", "interrupted", "failed")
+# What training writes into a run folder, and nothing else may (`runfolder.paths`): its
+# files, and the folders whose whole content is its own.
+OWN_NAMES = frozenset(
+    {CONFIG, STATUS, LOCK, TENSORBOARD, CHECKPOINTS, BEST, *(f"{name}.csv" for name in LOGS)}
+)
+STATUSES = ("running", "finished", "interrupted", "failed", "diverged")
 
 # What compare keeps beside the run folders under --out.
 SWEEP_LOGS = "logs"
@@ -148,17 +154,45 @@ class Status:
     def get(self, key: str, default: Any = None) -> Any:
         return (self.values or {}).get(key, default)
 
+    # Typed reads: run.json may have been edited by hand, so a value of the wrong type (or
+    # an infinite or negative count) reads as unknown, None, rather than failing later.
+    def text(self, key: str) -> str | None:
+        value = self.get(key)
+        return value if isinstance(value, str) else None
+
+    def number(self, key: str) -> float | None:
+        """A finite number, not negative (times, rates, durations)."""
+        value = self.get(key)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return None
+        return float(value) if math.isfinite(value) and value >= 0 else None
+
+    def count(self, key: str) -> int | None:
+        value = self.get(key)
+        ok = isinstance(value, int) and not isinstance(value, bool) and value >= 0
+        return value if ok else None
+
+    def flag(self, key: str) -> bool | None:
+        value = self.get(key)
+        return value if isinstance(value, bool) else None
+
+    def names(self, key: str) -> list[str] | None:
+        """A list of folder names (`population`)."""
+        value = self.get(key)
+        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+        return value if ok else None
+
     @property
     def state(self) -> str:
-        """running, finished, interrupted or failed; `no run.json` or `unknown` otherwise."""
+        """running, finished, interrupted, failed or diverged; `no run.json` or `unknown`
+        otherwise."""
         if self.values is None:
             return "no run.json"
-        return str(self.values.get("status", "unknown"))
+        return self.text("status") or "unknown"
 
     @property
     def steps_done(self) -> int | None:
-        steps = self.get("steps_done")
-        return steps if isinstance(steps, int) and not isinstance(steps, bool) else None
+        return self.count("steps_done")
 
     def finished(self, total_steps: Any) -> bool:
         """The one rule: run.json says finished, at exactly the config's total_steps."""

@@ -24,6 +24,7 @@ from td3lab.sweep.plan import (
     job_argv,
     job_name,
     last_line,
+    launch_argv,
     plan,
     plan_line,
     population_line,
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     every = progress_every(args)
     runs = plan(args)
     out = Path(args.out)
-    todo = [p for p in runs if p.state != "finished"]
+    todo = [p for p in runs if p.to_train]
     jobs = populations(todo, args)
     wanted = auto_workers(jobs, cores, args.threads) if args.workers == "auto" else args.workers
     workers = max(1, min(wanted, len(jobs)))
@@ -90,8 +91,9 @@ def run(args: argparse.Namespace) -> int:
                 with open(log, "a", encoding="utf-8") as f:
                     f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
                     f.flush()
+                    # Dying with this process: a killed compare leaves no training behind.
                     proc = subprocess.Popen(
-                        argv,
+                        launch_argv(argv),
                         stdout=f,
                         stderr=subprocess.STDOUT,
                         stdin=subprocess.DEVNULL,
@@ -104,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
                 job, started, log = running.pop(proc)
                 elapsed = duration(time.monotonic() - started)
                 for p in job:
+                    if tally.resumes_alone(job, p, f"exit {proc.returncode}"):
+                        pending.append([p])  # its population is gone
+                        continue
                     tally.ended(
                         p,
                         proc.returncode == 0,

@@ -18,6 +18,7 @@ from typing import Any
 from td3lab.config import flatten
 from td3lab.errors import UsageError
 from td3lab.runfolder import layout
+from td3lab.runfolder.paths import check_output_folder
 
 # How a run is trained: `td3lab train` in a fresh interpreter. Tests point this elsewhere.
 TRAIN_COMMAND = [sys.executable, "-m", "td3lab", "train"]
@@ -33,12 +34,21 @@ class Planned:
     grid: list[tuple[str, str]]  # (field, value as given on the command line)
     folder: Path
     config: dict[str, Any]
-    state: str = "new"  # new, finished or unfinished
+    state: str = "new"  # new, finished, unfinished or diverged
+    # The folder's total_steps where it is smaller than this comparison's: the run, finished
+    # or not, resumes and is extended (`train --resume RUN --total-steps N`).
+    extends_from: int | None = None
 
     @property
     def label(self) -> str:
         grid = f" ({', '.join(f'{k}={v}' for k, v in self.grid)})" if self.grid else ""
         return f"{self.algo}{grid} seed {self.seed}"
+
+    @property
+    def to_train(self) -> bool:
+        """Whether compare trains it: not finished, nor diverged (it would only diverge
+        again; the user decides, docs/checkpoints.md)."""
+        return self.state in ("new", "unfinished")
 
     @property
     def total_steps(self) -> int:
@@ -156,9 +166,9 @@ def plan(args: argparse.Namespace) -> list[Planned]:
     seeds = parse_seeds(args.seeds)
     grid = parse_grid(args.grid, args.sets)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} is a file; name a folder for the run folders")
+    check_output_folder(out)
     planned, names = [], set()
+    spellings: dict[tuple[str, str], str] = {}
     for algo in algos:
         for combo in _crossed(grid):
             for seed in seeds:
@@ -171,17 +181,35 @@ def plan(args: argparse.Namespace) -> list[Planned]:
                     total_steps=args.total_steps,
                     device=getattr(args, "device", None),
                 )
+                config = _json(cfg.to_dict())
+                _refuse_same_values(combo, flatten(config), spellings)
                 name = folder_name(algo, combo, seed)
                 if name in names:
                     raise UsageError(f"two grid values give the same run folder name '{name}'")
                 names.add(name)
-                planned.append(Planned(algo, seed, combo, out / name, _json(cfg.to_dict())))
+                planned.append(Planned(algo, seed, combo, out / name, config))
     # Seed by seed (every preset's seed 0 first): a comparison stopped part-way can
     # still compare every preset.
     planned.sort(key=lambda p: seeds.index(p.seed))
     for p in planned:
         p.state = _folder_state(p)
     return planned
+
+
+def _refuse_same_values(
+    combo: list[tuple[str, str]], resolved: dict[str, Any], spellings: dict[tuple[str, str], str]
+) -> None:
+    """Refuse two spellings of one grid value (`1e-3` and `0.001`): they would train two
+    runs of the same config under two folder names. `spellings` maps each (field, resolved
+    value) seen so far to the spelling that gave it."""
+    for field, text in combo:
+        key = (field, json.dumps(resolved.get(field), sort_keys=True))
+        first = spellings.setdefault(key, text)
+        if first != text:
+            raise UsageError(
+                f"--grid {field}: {first} and {text} are the same value ({key[1]}) and would "
+                "train the same run twice; give it once"
+            )
 
 
 def config_warnings(runs: list[Planned]) -> list[str]:
@@ -198,10 +226,29 @@ def config_warnings(runs: list[Planned]) -> list[str]:
 def plan_line(runs: list[Planned], out: Path) -> str:
     """`td3lab compare: 15 run(s) into OUT: 3 finished, 1 unfinished, 11 new`."""
     counts = {s: sum(p.state == s for p in runs) for s in ("finished", "unfinished", "new")}
+    diverged = sum(p.state == "diverged" for p in runs)
+    extends = extension_line(runs)
     return (
         f"td3lab compare: {len(runs)} run(s) into {out}: {counts['finished']} finished, "
         f"{counts['unfinished']} unfinished, {counts['new']} new"
+        + (f", {diverged} diverged (skipped)" if diverged else "")
+        + (f"; {extends}" if extends else "")
     )
+
+
+def extension_line(runs: list[Planned]) -> str | None:
+    """`extends 15 runs from 300,000 to 1,000,000 steps`, by the totals they had; None when
+    no run is extended."""
+    groups: dict[tuple[int, int], int] = {}
+    for p in runs:
+        if p.extends_from is not None:
+            key = (p.extends_from, p.total_steps)
+            groups[key] = groups.get(key, 0) + 1
+    parts = [
+        f"{n} run{'s' if n > 1 else ''} from {old:,} to {new:,} steps"
+        for (old, new), n in sorted(groups.items())
+    ]
+    return f"extends {', '.join(parts)}" if parts else None
 
 
 def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
@@ -210,11 +257,15 @@ def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
     for p in runs:
         if p.state == "finished":
             print(f"  {p.label}: finished -> {p.folder}")
+        elif p.state == "diverged":
+            print(f"  {p.label}: {diverged_text(p)}")
     for i, job in enumerate(jobs, 1):
         together = f" (population of {len(job)})" if len(job) > 1 else ""
         for p in job:
             done = layout.resume_step(p.folder) if p.state == "unfinished" else 0
             steps = f", resumes at {done:,}/{p.total_steps:,} steps" if done else ""
+            if p.extends_from is not None:
+                steps += f", extends from {p.extends_from:,}"
             print(f"  {i}. {p.label}: {p.state}{steps}{together} -> {p.folder}")
 
 
@@ -230,6 +281,7 @@ def _json(value: Any) -> Any:
 
 def _folder_state(p: Planned) -> str:
     folder = p.folder
+    check_output_folder(folder, "run folder")  # a dangling link, say: its training would fail
     if not folder.exists() or (folder.is_dir() and not any(folder.iterdir())):
         return "new"
     if not folder.is_dir():
@@ -243,15 +295,37 @@ def _folder_state(p: Planned) -> str:
     except UsageError as e:
         raise UsageError(f"{e}; move the folder away") from None
     old, new = flatten(existing), flatten(p.config)
+    have, want = old.get("total_steps"), new.get("total_steps")
+    # A smaller total_steps is a run to extend, checked below; any other difference refuses.
+    longer = type(have) is int and type(want) is int and have < want
     # Only fields both know are compared, so that a td3lab that adds a field can still resume.
-    for key in sorted(old.keys() & new.keys()):
+    for key in sorted(old.keys() & new.keys() - ({"total_steps"} if longer else set())):
         if old[key] != new[key]:
+            shorter = " (a run can only be extended)" if key == "total_steps" else ""
             raise UsageError(
                 f"{folder} holds a run with {key}={json.dumps(old[key])}, this comparison asks "
-                f"for {json.dumps(new[key])}; use another --out or move the folder away"
+                f"for {json.dumps(new[key])}{shorter}; use another --out or move the folder away"
             )
-    finished = layout.read_status(folder).finished(p.config.get("total_steps"))
-    return "finished" if finished else "unfinished"
+    status = layout.read_status(folder)
+    if status.state == "diverged":
+        return "diverged"
+    if longer:
+        from td3lab.config import from_dict
+        from td3lab.train.loop import check_extension
+
+        check_extension(from_dict(existing), want, layout.resume_step(folder), folder)
+        p.extends_from = have
+        return "unfinished"
+    return "finished" if status.finished(p.config.get("total_steps")) else "unfinished"
+
+
+def diverged_text(p: Planned) -> str:
+    """What compare says of a run that diverged in an earlier compare, which it skips."""
+    reason = layout.read_status(p.folder).text("reason") or "no reason recorded"
+    return (
+        f"DIVERGED earlier ({reason}), skipped; to train it again, move the folder away or "
+        f"resume it from its last finite checkpoint (td3lab train --resume {p.folder})"
+    )
 
 
 def populations(
@@ -355,8 +429,8 @@ def _started(group: list[Planned]) -> tuple[list[Planned], list[list[Planned]]]:
         if status.values is None and not layout.list_checkpoints(p.folder):
             fresh.append(p)
             continue
-        names = status.get("population")
-        if isinstance(names, list) and len(names) > 1:
+        names = status.names("population")
+        if names is not None and len(names) > 1:
             by_marker.setdefault(json.dumps(names), []).append(p)
         else:
             alone.append([p])
@@ -456,7 +530,14 @@ def job_args(
             p.state = "unfinished"
     env = ["--env", args.env_id] if args.env_id is not None else []
     folders = [str(p.folder) for p in job] if folders is None else folders
-    return ["--resume", *folders, *env, "--threads", str(threads), "--no-progress"]
+    return ["--resume", *folders, *env, *_extend(job), "--threads", str(threads), "--no-progress"]
+
+
+def _extend(job: list[Planned]) -> list[str]:
+    """`--total-steps N` where a resumed job is extended (a population's members alike)."""
+    if all(p.extends_from is None for p in job):
+        return []
+    return ["--total-steps", str(job[0].total_steps)]
 
 
 def job_argv(job: list[Planned], args: argparse.Namespace, threads: int) -> list[str]:
@@ -479,9 +560,10 @@ def train_args(
     common = ["--threads", str(threads), "--no-progress"]
     if (state or p.state) == "unfinished":
         # The folder's config.json is the config; train refuses any other option with it
-        # but --env, which a module:Env id needs (the user's word, not the folder's).
+        # but --env, which a module:Env id needs (the user's word, not the folder's), and
+        # --total-steps, which extends it.
         env = ["--env", args.env_id] if args.env_id is not None else []
-        return ["--resume", str(folder), *env, *common]
+        return ["--resume", str(folder), *env, *_extend([p]), *common]
     argv = ["--algo", p.algo, "--seed", str(p.seed), "--out", str(folder)]
     if config is not None:
         argv += ["--config", str(config)]
@@ -509,6 +591,35 @@ def child_env(threads: int) -> dict[str, str]:
     src = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = os.pathsep.join([src, *filter(None, [env.get("PYTHONPATH")])])
     return env
+
+
+# Starts a training the way a shell would, from whichever executor runs it:
+# - with the signal mask cleared and SIGINT/SIGTERM at their defaults: a Ray worker runs
+#   with SIGINT blocked, and a blocked mask survives exec, so the training would never see
+#   the SIGINT that asks it to checkpoint and stop;
+# - dying with its parent (Linux's PR_SET_PDEATHSIG survives exec), so that a killed
+#   compare or Ray worker leaves no orphan training behind, still holding its run's lock.
+# After the exec the process is exactly the argv it was given.
+_LAUNCH = """\
+import ctypes, os, signal, sys
+signal.pthread_sigmask(signal.SIG_SETMASK, [])
+for signum in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(signum, signal.SIG_DFL)
+try:
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)
+except (OSError, AttributeError):
+    pass
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(1)
+os.execv(sys.argv[2], sys.argv[2:])
+"""
+
+
+def launch_argv(argv: list[str]) -> list[str]:
+    """`argv` (a program's path and its arguments) started through `_LAUNCH`, as a child
+    of this process that dies with it. Popen this from the thread that waits for it: the
+    death signal follows the thread that forked."""
+    return [sys.executable, "-c", _LAUNCH, str(os.getpid()), *argv]
 
 
 def last_line(path: Path) -> str:

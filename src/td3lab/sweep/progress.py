@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from td3lab.runfolder import layout
-from td3lab.sweep.plan import Planned
+from td3lab.sweep.plan import Planned, diverged_text
 from td3lab.text import duration
 
 
@@ -27,7 +27,7 @@ class JobProgress:
 
     def __init__(self, runs: list[Planned], every: float) -> None:
         self.every = every
-        self.todo = [p for p in runs if p.state != "finished"]
+        self.todo = [p for p in runs if p.to_train]
         self.start = {p.folder: layout.resume_step(p.folder) for p in self.todo}
         self.total = sum(p.total_steps - self.start[p.folder] for p in self.todo)
         # (time, steps) of each run when first seen and when first seen to have moved on
@@ -146,6 +146,7 @@ def projection_line(done: int, total: int, rate: float) -> str:
 # of them before its handler is set, or a cancelled Ray task. A SIGKILL (the OOM killer) or
 # a crash is no stop, though the run.json of an earlier stop may still say "interrupted".
 STOP_EXITS = ("exit 130", "exit 143", "exit -2", "exit -15", "cancelled")
+DIVERGED_EXIT = "exit 3"  # a run diverged (a population: one of its members)
 
 
 class Tally:
@@ -160,6 +161,7 @@ class Tally:
             "skipped": [],
             "stopped": [],
             "failed": [],
+            "diverged": [],
         }
         self.notes: list[str] = []  # extra summary lines (the Ray backend's retries)
         self.say = lambda text: print(text, flush=True)  # a progress bar's, while there is one
@@ -173,6 +175,24 @@ class Tally:
             if p.state == "finished":
                 self.results["skipped"].append(p)
                 self.report(p, f"already finished ({_steps(p)} steps), skipped")
+            elif p.state == "diverged":
+                self.results["diverged"].append(p)
+                self.report(p, diverged_text(p))
+
+    def resumes_alone(self, job: list[Planned], p: Planned, exit_text: str) -> bool:
+        """Whether `p` was checkpointed and stopped because another member of its
+        population diverged (then said here): the executor trains it on, alone."""
+        stopped = (
+            len(job) > 1
+            and exit_text == DIVERGED_EXIT
+            and layout.read_status(p.folder).state == "interrupted"
+        )
+        if stopped:
+            self.say(
+                f"  {p.label}: stopped at {_steps(p)} steps, a member of its population "
+                "diverged; it goes on alone"
+            )
+        return stopped
 
     def ended(
         self,
@@ -190,11 +210,25 @@ class Tally:
         if ok and status.get("status") == "finished":
             self.results["finished"].append(p)
             self.report(p, f"finished ({_steps(p)} steps) in {elapsed}{suffix}")
+        elif status.state == "diverged":
+            self.results["diverged"].append(p)
+            log = log or layout.sweep_log(self.out, p.folder.name)
+            self.report(
+                p, f"DIVERGED after {elapsed}{suffix}: {status.text('reason')} [log: {log}]"
+            )
         elif status.get("status") == "interrupted" and exit_text in STOP_EXITS:
             # Stopped by a signal after a checkpoint: the next compare resumes it. A run.json
             # left "interrupted" by an earlier stop says nothing of an attempt that failed.
             self.results["stopped"].append(p)
             self.report(p, f"stopped by a signal at {_steps(p)} steps after {elapsed}{suffix}")
+        elif status.state == "interrupted" and exit_text == DIVERGED_EXIT:
+            # Its population stopped when another member diverged; it is checkpointed.
+            self.results["stopped"].append(p)
+            self.report(
+                p,
+                f"stopped at {_steps(p)} steps after {elapsed}{suffix}: a member of its "
+                "population diverged; the next compare resumes it alone",
+            )
         else:
             self.results["failed"].append(p)
             log = log or layout.sweep_log(self.out, p.folder.name)
@@ -208,7 +242,8 @@ class Tally:
         r = self.results
         print(
             f"td3lab compare: {len(r['finished'])} trained, {len(r['skipped'])} skipped "
-            f"(already finished), {len(r['stopped'])} stopped, {len(r['failed'])} failed",
+            f"(already finished), {len(r['stopped'])} stopped, {len(r['failed'])} failed"
+            + (f", {len(r['diverged'])} diverged" if r["diverged"] else ""),
             flush=True,
         )
         for line in self.notes:
@@ -216,7 +251,9 @@ class Tally:
         for p in r["failed"]:
             log = layout.sweep_log(self.out, p.folder.name)
             print(f"  failed: {p.label} -> {p.folder} (log: {log})")
+        for p in r["diverged"]:
+            print(f"  diverged: {p.label} -> {p.folder} (a rerun skips it)")
         if r["stopped"] or r["failed"]:
             print("  rerun the same command to resume unfinished runs")
         print(f"  report: td3lab report {self.out}", flush=True)
-        return 1 if r["stopped"] or r["failed"] else 0
+        return 1 if r["stopped"] or r["failed"] or r["diverged"] else 0

@@ -173,28 +173,6 @@ def _node_name() -> str:
         return ip
 
 
-# Starts `python -m td3lab train ...` the way a shell would, from inside a Ray worker:
-# - with the signal mask cleared and SIGINT/SIGTERM at their defaults: a Ray worker runs
-#   with SIGINT blocked, and a blocked mask survives exec, so the training would never see
-#   the SIGINT that asks it to checkpoint and stop;
-# - dying with the worker (Linux's PR_SET_PDEATHSIG survives exec), so that a killed worker
-#   leaves no orphan training behind on its node.
-# After the exec the process is exactly the local backend's `python -m td3lab train ...`.
-_LAUNCH = """\
-import ctypes, os, signal, sys
-signal.pthread_sigmask(signal.SIG_SETMASK, [])
-for signum in (signal.SIGINT, signal.SIGTERM):
-    signal.signal(signum, signal.SIG_DFL)
-try:
-    ctypes.CDLL(None).prctl(1, signal.SIGKILL)
-except (OSError, AttributeError):
-    pass
-if os.getppid() != int(sys.argv[1]):
-    sys.exit(1)
-os.execv(sys.executable, [sys.executable, *sys.argv[2:]])
-"""
-
-
 def _alive(pid: int) -> bool:
     """Whether the process runs; a zombie (dead, not yet reaped by its raylet) does not."""
     try:
@@ -362,8 +340,10 @@ class Attempt:
             log.write(header)
             log.flush()
             self.started = time.monotonic()
+            # Through the launcher: a Ray worker runs with SIGINT blocked, and the training
+            # must see the SIGINT that asks it to checkpoint, and die with the worker.
             self.proc = subprocess.Popen(
-                [sys.executable, "-c", _LAUNCH, str(os.getpid()), *argv],
+                planning.launch_argv([sys.executable, *argv]),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -650,7 +630,7 @@ def run(args: argparse.Namespace) -> int:
                 "(Ray gives each run its own GPU)"
             )
     out = Path(args.out)
-    todo = [p for p in runs if p.state != "finished"]
+    todo = [p for p in runs if p.to_train]
     jobs = planning.populations(todo, args, local=False)
     head = planning.plan_line(runs, out)
     per_run = f"each task {opts['threads']} CPU(s) × {opts['threads']} thread(s)"

@@ -88,10 +88,17 @@ class ReplayBuffer:
             "generator": self.generator.get_state(),
         }
 
-    def check_state_dict(self, state: Any, size: int | None = None, pos: int | None = None) -> None:
+    def check_state_dict(
+        self,
+        state: Any,
+        size: int | None = None,
+        pos: int | None = None,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
         """`state` against this buffer: names, shapes, dtypes, finite values, actions in
         [-1, 1], terminated 0 or 1, a position the fill allows and, given `size` and `pos`,
-        the loop's; a generator state the sampler can take."""
+        the loop's; given `bounds` (the observation space's low and high), observations
+        within them where they are finite; a generator state the sampler can take."""
         need(
             isinstance(state, dict) and set(state) == {*FIELDS, "pos", "generator"},
             "replay buffer state is not td3lab's",
@@ -122,6 +129,23 @@ class ReplayBuffer:
             bool((actions.abs() <= 1).all()),
             "buffer.actions holds actions outside [-1, 1]",
         )
+        if bounds is not None:
+            # A finite but absurd value (1e38) would overflow the first layer into inf and
+            # NaN: an observation is what the environment's space allows, where it says,
+            # with a margin of the space's own width, since environments do not always keep
+            # to their declared bounds (BipedalWalker does not clip its joint speeds).
+            low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+            with np.errstate(invalid="ignore", over="ignore"):
+                width = np.maximum(high - low, 1.0)
+            low, high = (
+                torch.as_tensor(x, dtype=torch.float32) for x in (low - width, high + width)
+            )
+            for name in ("obs", "next_obs"):
+                t = state[name]
+                need(
+                    bool(((t >= low) & (t <= high)).all()),
+                    f"buffer.{name} holds values far outside the observation space",
+                )
         terminated = state["terminated"]
         need(
             bool(((terminated == 0) | (terminated == 1)).all()),

@@ -31,12 +31,13 @@ from td3lab.algo.agent import TD3Agent
 from td3lab.algo.td3 import Batch
 from td3lab.checks import check_generator, is_count, is_finite, need
 from td3lab.config import Config, from_dict
-from td3lab.errors import RunFailed, StateError, UsageError
+from td3lab.errors import Diverged, RunFailed, StateError, UsageError
 from td3lab.runfolder import checkpoint as ckpt
 from td3lab.runfolder import layout
-from td3lab.runfolder.files import CsvLog, TensorBoard, complete_rows, truncate_rows
+from td3lab.runfolder.files import CsvLog, TensorBoard, complete_rows, read_csv, truncate_rows
 from td3lab.train import allocator
 from td3lab.train.buffer import ReplayBuffer
+from td3lab.train.divergence import check_action, check_row, check_state
 from td3lab.train.envs import (
     EVAL_STREAM,
     TRAIN_STREAM,
@@ -182,9 +183,10 @@ class Episode:
             "obs": torch.as_tensor(np.asarray(self.obs)),
         }
 
-    def check_state_dict(self, state: Any, step: int) -> None:
+    def check_state_dict(self, state: Any, step: int, started: int | None = None) -> None:
         """At most `step` actions in [-1, 1], a finite return, an observation of this
-        environment's shape."""
+        environment's shape; given `started` (the step the episode began at), exactly one
+        action per step since: the replay must arrive where the checkpoint was."""
         need(isinstance(state, dict) and set(state) == {"return", "actions", "obs"},
              "the episode in progress is not td3lab's")  # fmt: skip
         actions, obs = state["actions"], state["obs"]
@@ -201,6 +203,11 @@ class Episode:
             and bool(torch.isfinite(actions).all())
             and bool((actions.abs() <= 1).all()),
             "the episode's actions are not actions of this environment",
+        )
+        need(
+            started is None or actions.shape[0] == step - started,
+            f"the episode in progress has {actions.shape[0]} actions, but it began at step "
+            f"{started} and the checkpoint is at step {step}",
         )
         need(
             isinstance(obs, torch.Tensor)
@@ -239,6 +246,12 @@ def check_global_rng_state(state: Any) -> None:
         and (py[2] is None or is_finite(py[2])),
         "the process generators' state is not Python's and torch's",
     )
+    # Mersenne Twister's state is the top bit of its first word and the 623 words after it:
+    # all zero, it draws zeros forever. CPython's setstate takes it; torch refuses its own.
+    need(
+        py[1][0] >= 2**31 or any(py[1][1:624]),
+        "Python's generator state is all zeros, which no seeding gives",
+    )
     check_generator(state["torch"], torch.default_generator, "torch's generator state")
     try:
         random.Random().setstate((py[0], tuple(py[1]), py[2]))
@@ -255,7 +268,16 @@ def load_global_rng_state(state: dict[str, Any]) -> None:
 class Trainer:
     """One run: its environments, agent, buffer, exploration, counters and run folder."""
 
-    def __init__(self, cfg: Config, out: Path, progress: bool = True) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        out: Path,
+        progress: bool = True,
+        precision: str | None = None,
+        compile: bool | None = None,
+    ) -> None:
+        """`precision` and `compile`: the arithmetic a resumed run trained with, which it
+        keeps (`open_run`); None: the config's."""
         self.cfg = cfg
         self.out = Path(out)
         self.progress = progress
@@ -267,12 +289,13 @@ class Trainer:
         check_fits(cfg, obs_dim, act_dim, self.device)  # before the buffer is allocated
         fast.prepare_process(self.device)
         seed_everything(cfg.seed)
-        self.agent = TD3Agent(cfg, obs_dim, act_dim, self.device)
+        self.agent = TD3Agent(cfg, obs_dim, act_dim, self.device, precision, compile)
         self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, self.device, cfg.seed + 2)
         self.exploration = Exploration(cfg, act_dim)
         self.counters = Counters()
         self.episode = Episode(obs_dim, act_dim)
         self.resumed_from: int | None = None
+        self.extended_from: int | None = None  # the total_steps a resume extends the run from
         self.resumed_obs: np.ndarray | None = None  # where the replayed episode must arrive
         self.stop_signal: int | None = None
         self.started = time.perf_counter()
@@ -287,6 +310,7 @@ class Trainer:
         self.population: list[str] | None = None
         # What resuming leaves to change in the folder: damaged and later checkpoints.
         self._settle: tuple[list[tuple[Path, str]], list[Path]] = ([], [])
+        self._extended_config: dict[str, Any] | None = None  # config.json, once extended
 
     @property
     def step(self) -> int:
@@ -348,6 +372,8 @@ class Trainer:
             self.save_checkpoint()
             self.tb.close()  # the last flush of TensorBoard: its errors count before "finished"
             self.write_status("finished")
+        except Diverged as e:  # NaN or inf: stopped before anything of it was written
+            raise self._diverged(e) from None
         except OSError as e:  # a full disk, a folder removed under the run: one line
             raise self._failed(e) from None
         finally:
@@ -373,6 +399,18 @@ class Trainer:
             self.write_status("failed", reason=message)
         return RunFailed(message)
 
+    def _diverged(self, error: Diverged) -> Diverged:
+        """run.json says where the run diverged and which checkpoint is the last finite one;
+        the error says it in one line."""
+        kept = (
+            f"the last finite checkpoint is step {self.last_checkpoint:,}"
+            if self.last_checkpoint is not None
+            else "no checkpoint had been written"
+        )
+        message = f"{error}; {kept}"
+        self.write_status("diverged", reason=message, diverged_at=error.step)
+        return Diverged(message, error.step)
+
     def _collect(self, policy: Callable[[], np.ndarray] | None = None) -> bool:
         """One environment step, stored; the episode's row when it ends (then True).
         `policy` gives μ(s) where another computes it (a population, for all its agents)."""
@@ -381,6 +419,7 @@ class Trainer:
             policy = lambda: self.agent.policy(episode.obs)  # noqa: E731
         # Act: uniform random actions until learning starts, then μ(s) + Gaussian noise.
         action = self.exploration.action(counters.step, policy)
+        check_action(action, counters.step + 1)  # before the environment or buffer sees it
         next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
         self.buffer.add(episode.obs, action, reward, next_obs, terminated)
         episode.obs = next_obs
@@ -396,6 +435,7 @@ class Trainer:
                 "exploration_sigma": self.exploration.sigma(counters.step - 1),
                 "wall_time": self.wall_time(),
             }
+            check_row(row, counters.step)
             self.logs["episodes"].write(row)
             self.tb.scalars("episode", row, counters.step)
             counters.last_return = episode.ret
@@ -423,6 +463,7 @@ class Trainer:
             "updates_per_s": (agent.updates - last_updates) / (now - last_time),
             "wall_time": self.wall_time(),
         }
+        check_row(row, step)
         self.last_log = (now, agent.updates)
         self.logs["train"].write(row)
         self.tb.scalars("train", row, step)
@@ -478,6 +519,7 @@ class Trainer:
         return [episode_seed(cfg.seed, EVAL_STREAM, first + j) for j in range(cfg.eval_episodes)]
 
     def _evaluate(self) -> None:
+        self.check_networks()
         self._record_eval(evaluate(self.agent, self.cfg.env_id, self.eval_seeds(), self.cfg.gamma))
 
     def _record_eval(self, result: EvalResult) -> None:
@@ -485,6 +527,7 @@ class Trainer:
         cfg, counters = self.cfg, self.counters
         counters.evaluations += 1
         row = {"step": counters.step, **result.row(), "wall_time": self.wall_time()}
+        check_row(row, counters.step)
         self.logs["evals"].write(row)
         self.tb.scalars("eval", row, counters.step)
         counters.last_eval = row["return_mean"]
@@ -493,6 +536,12 @@ class Trainer:
             info = {"step": counters.step, "return_mean": row["return_mean"]}
             save_policy(self.out / layout.BEST, self.agent, cfg, info)
         self.write_status("running")
+
+    def check_networks(self) -> None:
+        """The agent's networks are finite: before an evaluation steps environments with
+        the actor, and saves it as the best policy."""
+        networks = {name: net.state_dict() for name, net in self.agent.networks().items()}
+        check_state(networks, self.counters.step, "the networks")
 
     def _catch_signals(self) -> dict[int, Any]:
         return catch_signals(self)
@@ -523,7 +572,9 @@ class Trainer:
     def wall_time(self) -> float:
         return self.counters.wall_time + time.perf_counter() - self.started
 
-    def write_status(self, status: str, reason: str | None = None) -> None:
+    def write_status(
+        self, status: str, reason: str | None = None, diverged_at: int | None = None
+    ) -> None:
         wall = self.wall_time()
         counters, agent = self.counters, self.agent
         best = counters.best_eval
@@ -557,6 +608,7 @@ class Trainer:
                 "best_eval_step": best[1] if best else None,
                 "resumed_from_step": self.resumed_from,
                 "population": self.population,
+                "diverged_at_step": diverged_at,
             },
         )
 
@@ -595,10 +647,15 @@ class Trainer:
         self.counters.check_state_dict(state["loop"], self.cfg)
         step = state["loop"]["step"]
         counts = expected_counts(self.cfg, step)
-        self.episode.check_state_dict(state["episode"], step)
+        started = self._episode_start(state["loop"]["episode"])
+        self.episode.check_state_dict(state["episode"], step, started)
         self.agent.check_state_dict(state["agent"], updates=counts["updates"])
+        space = self.env.observation_space
         self.buffer.check_state_dict(
-            state["buffer"], size=counts["buffer_size"], pos=counts["buffer_pos"]
+            state["buffer"],
+            size=counts["buffer_size"],
+            pos=counts["buffer_pos"],
+            bounds=(space.low, space.high),
         )
         self.exploration.check_state_dict(state["exploration"])
         check_global_rng_state(state["rng"])
@@ -610,13 +667,34 @@ class Trainer:
         self.exploration.load_state_dict(state["exploration"], check=False)
         load_global_rng_state(state["rng"])
 
+    def _episode_start(self, episodes: int) -> int | None:
+        """The step at which the episode in progress of a checkpoint that saw `episodes`
+        episodes end began: where the last of them ended, which only episodes.csv says (0
+        before the first ends). None where episodes.csv lacks that row: `open_run` refuses
+        a CSV shorter than its checkpoint saw, naming it."""
+        if episodes == 0:
+            return 0
+        path = layout.log_path(self.out, "episodes")
+        rows = read_csv(path) if path.is_file() else []
+        if len(rows) < episodes:
+            return None
+        row = rows[episodes - 1]
+        ended = row.get("step") or ""
+        need(
+            row.get("episode") == str(episodes - 1) and ended.isdigit(),
+            f"{path.name} row {episodes} does not say where episode {episodes - 1} ended",
+        )
+        return int(ended)
+
     def save_checkpoint(self, prune: bool = True) -> Path:
         """Everything needed to continue as if never stopped, in one atomic file. A
         population prunes only once every member has written its own (`prune=False`)."""
         folder = layout.checkpoint_dir(self.out)
         folder.mkdir(exist_ok=True)
         path = folder / layout.checkpoint_name(self.counters.step)
-        ckpt.write_state(path, ckpt.FORMAT, self.cfg, self.state_dict())
+        state = self.state_dict()
+        check_state(state, self.counters.step, "the checkpoint")  # the last one stays finite
+        ckpt.write_state(path, ckpt.FORMAT, self.cfg, state)
         self.last_checkpoint = self.counters.step
         if prune:
             self._prune()
@@ -642,7 +720,12 @@ class Trainer:
         (`load_state_dict`): a damaged or rewritten file is refused before any file of the
         run is touched."""
         loaded = ckpt.read(path, formats=(ckpt.FORMAT,))
-        if loaded.json("config") != self.cfg.to_dict():
+        # Both through this td3lab's schema: a field added since the checkpoint was written
+        # takes its default, which means what the run trained with. A checkpoint from before
+        # the run was extended says its shorter total_steps; the checks of its state against
+        # the longer schedule (`expected_counts`) answer for the rest.
+        written, here = loaded.config().to_dict(), self.cfg.to_dict()
+        if written.pop("total_steps") > here.pop("total_steps") or written != here:
             raise UsageError(
                 f"{path} was written by a different config than {self.out}/{layout.CONFIG}"
             )
@@ -664,14 +747,21 @@ class Trainer:
         self.resumed_from = self.last_checkpoint = self.counters.step
 
     @classmethod
-    def resume(cls, run: Path, progress: bool = True, env_id: str | None = None) -> Trainer:
+    def resume(
+        cls,
+        run: Path,
+        progress: bool = True,
+        env_id: str | None = None,
+        total_steps: int | None = None,
+    ) -> Trainer:
         """A Trainer that carries on a run folder from its latest intact checkpoint.
 
         A checkpoint whose content hash fails (bit rot, a copy cut short) is set aside as
         `NAME.damaged` and the one before it is used, with a line in `notes`; any other
         fault of a checkpoint or of the folder is refused before a file is changed.
-        `env_id` is the id the user gave on the command line (see `env_id_from_file`)."""
-        trainer = cls.open_run(run, progress, env_id)
+        `env_id` is the id the user gave on the command line (see `env_id_from_file`);
+        `total_steps`, a longer end for the run (`open_run`)."""
+        trainer = cls.open_run(run, progress, env_id, total_steps=total_steps)
         trainer.settle()
         return trainer
 
@@ -682,19 +772,35 @@ class Trainer:
         progress: bool = True,
         env_id: str | None = None,
         until: int | None = None,
+        total_steps: int | None = None,
     ) -> Trainer:
         """`resume`'s checks and loading, with no file of the run changed yet: `settle`
         makes the changes. `until`: resume from the latest checkpoint at or before this
         step (a population's members resume at the step they all have); the later ones
-        are removed when it settles."""
+        are removed when it settles. `total_steps`: extend the run to it (`check_extension`
+        refuses what would not be exact); `settle` writes it into config.json.
+
+        The run keeps the arithmetic it trained with (`kept_arithmetic`): the precision and
+        compile setting run.json records, whatever `precision=auto` would pick here."""
         run = Path(run)
         if not run.exists():
             raise UsageError(f"{run} does not exist")
         if not run.is_dir():
             raise UsageError(f"{run} is not a run folder (it is a file)")
-        cfg = from_dict(layout.read_config(run))
+        values = layout.read_config(run)
+        cfg = from_dict(values)
         env_id_from_file(cfg.env_id, run / layout.CONFIG, env_id)
-        trainer = cls(cfg, run, progress=progress)
+        old_total, extended = cfg.total_steps, None
+        if total_steps is not None and total_steps != old_total:
+            check_extension(cfg, total_steps, layout.resume_step(run), run)
+            extended = {**values, "total_steps": total_steps}
+            cfg = from_dict(extended)  # the new total checked as any config's is
+        precision, compile, notes = kept_arithmetic(cfg, layout.read_status(run), run)
+        trainer = cls(cfg, run, progress=progress, precision=precision, compile=compile)
+        trainer.notes += notes
+        if extended is not None:
+            trainer.extended_from = old_total
+            trainer._extended_config = extended
         trainer.lock = layout.lock_run(run)  # before touching any file of the run
         found = layout.list_checkpoints(run)
         later = [p for p in found if until is not None and layout.checkpoint_step(p.name) > until]
@@ -736,6 +842,9 @@ class Trainer:
             path.unlink(missing_ok=True)
         for name, header in layout.LOGS.items():
             truncate_rows(layout.log_path(run, name), header, rows[name])
+        if self._extended_config is not None:  # every check has passed: the new end
+            layout.write_config(run, self._extended_config)
+            self._extended_config = None
         self._settle = ([], [])
 
 
@@ -771,6 +880,64 @@ def expected_counts(cfg: Config, step: int) -> dict[str, int]:
         "buffer_size": min(step, cfg.buffer_size),
         "buffer_pos": step % cfg.buffer_size,
     }
+
+
+def check_extension(cfg: Config, total_steps: int, done: int, run: Path) -> None:
+    """Refuse, in one line, to train a run of `cfg` whose latest checkpoint is at step
+    `done` to `total_steps` instead, where that would not give the run trained to
+    `total_steps` from the start: a shorter run (it may have trained past its new end),
+    or a longer one after its final evaluation at a step that is no multiple of
+    `eval_every` (`_eval_due`), which that run would not have. Nothing else of a run
+    depends on its total_steps (exploration decays over `noise_decay_steps`)."""
+    old = cfg.total_steps
+    if total_steps < old:
+        raise UsageError(
+            f"{run} trains to {old:,} steps ({done:,} done); --total-steps {total_steps:,} "
+            "would shorten it, and a run can only be extended"
+        )
+    if total_steps > old and done >= old and cfg.eval_episodes > 0 and old % cfg.eval_every:
+        raise UsageError(
+            f"{run} cannot be extended exactly: it evaluated at its end, step {old:,}, no "
+            f"multiple of eval_every={cfg.eval_every:,}; a run trained to {total_steps:,} "
+            "from the start has no evaluation there"
+        )
+
+
+def kept_arithmetic(
+    cfg: Config, status: layout.Status, run: Path
+) -> tuple[str | None, bool | None, list[str]]:
+    """The precision and compile setting a resumed run of `cfg` keeps, and a line for the
+    user where they differ from what this machine would pick. Where the config leaves
+    them to the machine (`precision=auto`; compile=true, eager where there was no
+    compiler), run.json's record of what the run trained with stands: a run started in
+    fp32 goes on in fp32 on a CPU with native bfloat16. None: the config's (a run.json
+    from before these were recorded, or none yet)."""
+    path, recorded = run / layout.STATUS, status.values or {}
+    device = resolve_device(cfg.device)
+    precision, compile, notes = None, None, []
+    if "precision" in recorded:
+        value = recorded["precision"]
+        if value not in ("fp32", "bf16"):
+            raise UsageError(f"{path} says precision {value!r}, which is neither fp32 nor bf16")
+        if cfg.precision == "auto":
+            precision, here = value, fast.resolve_precision("auto", device)
+            if value != here:
+                notes.append(
+                    f"trained in {value}; resuming in {value} (precision=auto would pick "
+                    f"{here} on this machine)"
+                )
+    if "compiled" in recorded:
+        value = recorded["compiled"]
+        if not isinstance(value, bool):
+            raise UsageError(f"{path} says compiled {value!r}, which is neither true nor false")
+        if cfg.compile and not value:
+            compile = False
+            if fast.compiler_missing(device) is None:
+                notes.append(
+                    "trained with the update eager (compile=true could not compile it "
+                    "there); resuming eagerly"
+                )
+    return precision, compile, notes
 
 
 def _device_name(device: torch.device) -> str:

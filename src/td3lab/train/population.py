@@ -17,6 +17,8 @@ from __future__ import annotations
 import contextlib
 import signal
 import time
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +29,10 @@ from tqdm import tqdm
 from td3lab.algo.population import PopulationAgent, can_share
 from td3lab.algo.td3 import Batch
 from td3lab.config import Config, from_dict
-from td3lab.errors import RunFailed, UsageError
+from td3lab.errors import Diverged, RunFailed, UsageError
 from td3lab.runfolder import layout
 from td3lab.train.envs import env_id_from_file, make_env
-from td3lab.train.evaluation import evaluate_population
+from td3lab.train.evaluation import evaluate, evaluate_population
 from td3lab.train.loop import Interrupted, Trainer, catch_signals
 from td3lab.train.memory import check_fits
 
@@ -50,24 +52,42 @@ class Population:
         self.agent = PopulationAgent([m.agent for m in members])
         self.progress = progress
         self.stop_signal: int | None = None
+        self.diverged: dict[int, Diverged] = {}  # the members that diverged, by index
+
+    @property
+    def lead(self) -> Trainer:
+        """The member whose schedule answers for all (every member has the same): one
+        that has not diverged, since a diverged member stops stepping."""
+        live = (m for i, m in enumerate(self.members) if i not in self.diverged)
+        return next(live, self.members[0])
 
     @property
     def step(self) -> int:
-        return self.members[0].step
+        return self.lead.step
 
     @classmethod
     def resume(
-        cls, runs: list[Path], progress: bool = True, env_id: str | None = None
+        cls,
+        runs: list[Path],
+        progress: bool = True,
+        env_id: str | None = None,
+        total_steps: int | None = None,
     ) -> Population:
         """The population of these run folders, each from the latest checkpoint that all of
         them have (a kill between two members' checkpoints leaves one member ahead). Every
         folder is checked before any is changed, and runs that did not train together in
-        exactly this population are refused: rolling one back would lose its work."""
+        exactly this population are refused: rolling one back would lose its work.
+        `total_steps`: extend every member to it (`Trainer.open_run`)."""
         runs = [Path(r) for r in runs]
         configs = [from_dict(layout.read_config(run)) for run in runs]
         for run, cfg in zip(runs, configs, strict=True):  # before any environment is made
             env_id_from_file(cfg.env_id, run / layout.CONFIG, env_id)
-        if not can_share(configs):
+        # Extended, every member trains to the new total (a kill between two members'
+        # config.json writes may have left some of them at it already).
+        shared = [
+            c if total_steps is None else replace(c, total_steps=total_steps) for c in configs
+        ]
+        if not can_share(shared):
             raise UsageError(
                 "these runs cannot train as one population: their configs differ in more "
                 "than the per-agent fields (seed, learning rates, tau, gamma, noise)"
@@ -80,7 +100,10 @@ class Population:
         members: list[Trainer] = []
         try:
             while True:
-                members = [Trainer.open_run(run, False, env_id, until=until) for run in runs]
+                members = [
+                    Trainer.open_run(run, False, env_id, until=until, total_steps=total_steps)
+                    for run in runs
+                ]
                 at = {m.step for m in members}
                 if len(at) == 1:
                     break
@@ -102,7 +125,6 @@ class Population:
     # ---------------------------------------------------------------- the loop
     def run(self) -> None:
         cfg, members = self.cfg, self.members
-        lead = members[0]  # every member has the same schedule: the lead's answers for all
         started = time.perf_counter()
         for m in members:
             m.started = started
@@ -130,12 +152,13 @@ class Population:
                 m.last_log = (time.perf_counter(), m.agent.updates)
             handlers = catch_signals(self)
             while self.step < cfg.total_steps:
+                self._stop_if_diverged()
                 if self.stop_signal is not None:
                     self.save_checkpoints()
                     for m in members:
                         m.write_status("interrupted")
                     raise Interrupted(self.stop_signal, self.step)
-                if lead._checkpoint_due(self.step):
+                if self.lead._checkpoint_due(self.step):
                     self.save_checkpoints()
 
                 collect()
@@ -144,16 +167,16 @@ class Population:
                 step = self.step
                 if step >= cfg.learning_starts and step % cfg.train_freq == 0:
                     batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
-                    if lead._can_collect_ahead() and self.stop_signal is None:
+                    if self.lead._can_collect_ahead() and self.stop_signal is None:
                         collect()
                         batches.append((self.step, self._sample()))
                     for at, batch in batches:
                         self.agent.update(batch)
-                        for m in members:
-                            m._train_row(at)
+                        self._each(lambda i, m, at=at: m._train_row(at))
 
-                if lead._eval_due(self.step):
+                if self.lead._eval_due(self.step):
                     self._evaluate()
+            self._stop_if_diverged()
             self.save_checkpoints()
             for m in members:
                 m.tb.close()
@@ -179,8 +202,7 @@ class Population:
                 actions.append(self.agent.policy(obs)[:, 0])
             return actions[0][i]
 
-        for i, m in enumerate(members):
-            m._collect(lambda i=i: mu(i))
+        self._each(lambda i, m: m._collect(lambda: mu(i)))
 
     def _sample(self) -> Batch:
         """Each member's batch from its own buffer and generator, stacked `[K, B, ·]`."""
@@ -190,23 +212,77 @@ class Population:
 
     def _evaluate(self) -> None:
         members = self.members
-        results = evaluate_population(
-            self.agent,
-            self.cfg.env_id,
-            [m.eval_seeds() for m in members],
-            [m.cfg.gamma for m in members],
-        )
-        for i, (m, result) in enumerate(zip(members, results, strict=True)):
-            self.agent.write_member(i)  # the best policy is saved from the member's agent
-            m._record_eval(result)
+        for i in range(len(members)):
+            self.agent.write_member(i)  # checked, and saved as the best policy, from its agent
+        self._each(lambda i, m: m.check_networks())
+        if self.diverged:  # its actor must not step environments: the others one by one
+            results = [
+                evaluate(m.agent, m.cfg.env_id, m.eval_seeds(), m.cfg.gamma)
+                if i not in self.diverged
+                else None
+                for i, m in enumerate(members)
+            ]
+        else:
+            results = evaluate_population(
+                self.agent,
+                self.cfg.env_id,
+                [m.eval_seeds() for m in members],
+                [m.cfg.gamma for m in members],
+            )
+        self._each(lambda i, m: m._record_eval(results[i]))
 
     def save_checkpoints(self) -> None:
-        """Every member's checkpoint at this step; then, and only then, the pruning."""
-        for i, m in enumerate(self.members):
+        """Every member's checkpoint at this step; then, and only then, the pruning. A
+        checkpoint refused (not finite) stops the population here."""
+
+        def save(i: int, m: Trainer) -> None:
             self.agent.write_member(i)
             m.save_checkpoint(prune=False)
-        for m in self.members:
+
+        self._each(save)
+        self._each(lambda i, m: m._prune())
+        self._stop_if_diverged()
+
+    def _each(self, do: Callable[[int, Trainer], None]) -> None:
+        """`do(i, member)` for every member that has not diverged. One that diverges now
+        is set aside, nothing more of it written, and the others go on to the end of the
+        loop's iteration, where they can be checkpointed (`_stop_if_diverged`)."""
+        for i, m in enumerate(self.members):
+            if i in self.diverged:
+                continue
+            try:
+                do(i, m)
+            except Diverged as e:
+                self.diverged[i] = e
+
+    def _stop_if_diverged(self) -> None:
+        """A member that diverged stops the population, whose one computation it shares:
+        its run.json says diverged, and every other member is checkpointed here and
+        interrupted, to resume alone (the population it trained in is gone)."""
+        if not self.diverged:
+            return
+
+        def save(i: int, m: Trainer) -> None:
+            if m.last_checkpoint != m.step:
+                self.agent.write_member(i)
+                m.save_checkpoint(prune=False)
             m._prune()
+
+        self._each(save)  # a member whose checkpoint is refused joins the diverged
+        self._each(lambda i, m: m.write_status("interrupted"))
+        errors = [self.members[i]._diverged(e) for i, e in sorted(self.diverged.items())]
+        first = sorted(self.diverged)[0]
+        message = f"{self.members[first].out.name}: {errors[0]}"
+        if len(errors) > 1:
+            others = [self.members[i].out.name for i in sorted(self.diverged)[1:]]
+            message += f"; {', '.join(others)} diverged too"
+        rest = len(self.members) - len(self.diverged)
+        if rest:
+            message += (
+                f"; the other {rest} member(s) are checkpointed at step {self.step:,}: "
+                "resume each alone with td3lab train --resume RUN"
+            )
+        raise Diverged(message, errors[0].step)
 
     def _failed(self, error: OSError) -> RunFailed:
         failures = [m._failed(error) for m in self.members]
@@ -239,11 +315,15 @@ def _common_step(runs: list[Path], steps: list[set[int]], configs: list[Config])
                 f"{run} did not train in a population of exactly these runs "
                 f"({', '.join(names)}); resume them one by one"
             )
-    total = configs[0].total_steps
-    finished = [layout.read_status(r).finished(total) for r in runs]
-    if any(finished) and not all(max(s, default=0) == total for s in steps):
-        done = runs[finished.index(True)]
-        raise UsageError(f"{done} has finished and the others have not; resume them one by one")
+    # Each at its own config's total: an extension killed part-way leaves some members'
+    # config.json at the new one.
+    finished = [
+        layout.read_status(r).finished(c.total_steps) for r, c in zip(runs, configs, strict=True)
+    ]
+    if any(finished):
+        done, total = runs[finished.index(True)], configs[finished.index(True)].total_steps
+        if not all(max(s, default=0) == total for s in steps):
+            raise UsageError(f"{done} has finished and the others have not; resume them one by one")
     common = set.intersection(*steps)
     if common:
         return max(common)
