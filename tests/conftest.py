@@ -122,3 +122,26 @@ def reference(tmp_path_factory):
     r = run_cli(*RESUME_TRAIN, "--out", str(out))
     assert r.returncode == 0, r.stderr
     return out
+
+
+def drop_column(path: Path, column: str) -> None:
+    """Rewrite a run-folder CSV without `column`, as a td3lab from before it wrote it."""
+    with open(path) as f:
+        rows = [{k: v for k, v in r.items() if k != column} for r in csv.DictReader(f)]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def diverging_compare(out: Path, population: str) -> list[str]:
+    """`compare` argv of two tiny Pendulum runs, one with a critic learning rate of 1e12
+    that diverges, the other healthy: td3__critic_lr=1e12__seed0, td3__critic_lr=3e-4__seed0."""
+    argv = ["compare", "--algos", "td3", "--seeds", "0", "--env", "Pendulum-v1",
+            "--total-steps", "600", "--grid", "critic_lr=1e12,3e-4", "--population", population,
+            "--out", str(out), "--progress-every", "0"]  # fmt: skip
+    for item in ("learning_starts=300", "network.hidden=[32,32]", "compile=false",
+                 "buffer_size=5000", "batch_size=32", "log_every=100", "eval_every=200",
+                 "eval_episodes=2", "checkpoint_every=200"):  # fmt: skip
+        argv += ["--set", item]
+    return argv

@@ -11,7 +11,7 @@ import pytest
 import torch
 from conftest import RESUME_SETS as SETS
 from conftest import RESUME_TRAIN as TRAIN
-from conftest import run_cli
+from conftest import drop_column, run_cli
 from safetensors.torch import load_file
 
 from td3lab.config import resolve
@@ -427,12 +427,7 @@ def test_a_log_from_before_a_new_column_resumes_with_it(tmp_path, reference):
     wait_for_step(out, proc, 1300)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    with open(out / "evals.csv") as f:
-        old = [{k: v for k, v in r.items() if k != "truncated_fraction"} for r in csv.DictReader(f)]
-    with open(out / "evals.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, list(old[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(old)
+    drop_column(out / "evals.csv", "truncated_fraction")
     saw = int(layout.list_checkpoints(out)[-1].name[5:14])
     r = run_cli("train", "--resume", str(out))
     assert r.returncode == 0, r.stderr

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import diverging_compare
 
 from td3lab.cli import main
 from td3lab.config import from_dict, resolve
@@ -583,13 +584,7 @@ def test_a_diverging_run_is_reported_and_the_others_train_on(tmp_path: Path, cap
     DIVERGED with its reason, trains the other to the end and exits 1; a rerun neither
     retrains it nor counts it as done, and its dry run says so."""
     out = tmp_path / "cmp"
-    argv = ["compare", "--algos", "td3", "--seeds", "0", "--env", "Pendulum-v1",
-            "--total-steps", "600", "--grid", "critic_lr=1e12,3e-4", "--population", "off",
-            "--out", str(out), "--progress-every", "0"]  # fmt: skip
-    for item in ("learning_starts=300", "network.hidden=[32,32]", "compile=false",
-                 "buffer_size=5000", "batch_size=32", "log_every=100", "eval_every=200",
-                 "eval_episodes=2", "checkpoint_every=200"):  # fmt: skip
-        argv += ["--set", item]
+    argv = diverging_compare(out, "off")
     diverging, healthy = out / "td3__critic_lr=1e12__seed0", out / "td3__critic_lr=3e-4__seed0"
     assert main(argv) == 1
     text = capsys.readouterr().out

@@ -44,6 +44,15 @@ def one_line_error(r, code=2):
     return r.stderr
 
 
+def refused_resume(run, cwd=None):
+    """`train --resume RUN` refused in one line with every file of the run unchanged: the
+    line."""
+    before = snapshot(run)
+    err = one_line_error(run_cli("train", "--resume", str(run), cwd=cwd))
+    assert snapshot(run) == before
+    return err
+
+
 def rewrite(path, state=None, tensors=None, config=None, dest=None):
     """Rewrite a checkpoint as a careful attacker would: edited, with a valid hash."""
     loaded = ckpt.read(path)
@@ -99,10 +108,8 @@ def test_a_file_naming_a_module_imports_nothing(tmp_path, reference):
     config = json.loads((run / "config.json").read_text())
     env(config)
     (run / "config.json").write_text(json.dumps(config))
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run), cwd=tmp_path))
+    err = refused_resume(run, cwd=tmp_path)
     assert "evilmod" in err
-    assert snapshot(run) == before
     r = run_cli("report", str(run), "--out", str(tmp_path / "report"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert not marker.exists(), "a file made td3lab import a module"
@@ -143,10 +150,8 @@ STATE_EDITS = {
 def test_rewritten_state_is_refused_before_any_file_changes(tmp_path, reference, edit):
     run = copy_run(reference, tmp_path / "run")
     rewrite(layout.list_checkpoints(run)[-1], state=STATE_EDITS[edit])
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert "step-000002000.safetensors" in err
-    assert snapshot(run) == before
 
 
 def test_csv_rows_beyond_the_files_are_refused_before_truncating_any(tmp_path, reference):
@@ -156,10 +161,8 @@ def test_csv_rows_beyond_the_files_are_refused_before_truncating_any(tmp_path, r
         path.unlink()
     lines = (run / "train.csv").read_bytes().splitlines(keepends=True)
     (run / "train.csv").write_bytes(b"".join(lines[:2]))
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)  # episodes.csv and evals.csv were not truncated either
     assert "train.csv has 1 rows" in err
-    assert snapshot(run) == before  # episodes.csv and evals.csv were not truncated either
 
 
 # ------------------------------------------------------------------ 3: damaged tensors
@@ -197,10 +200,8 @@ def test_a_damaged_only_checkpoint_is_refused_by_name(tmp_path, reference):
     for path in older:
         path.unlink()
     latest.write_bytes(latest.read_bytes()[:-1000])  # cut short
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert str(latest) in err and "no earlier checkpoint is intact" in err
-    assert snapshot(run) == before
 
 
 def test_non_finite_tensors_with_a_valid_hash_are_refused(tmp_path, reference):
@@ -211,10 +212,8 @@ def test_non_finite_tensors_with_a_valid_hash_are_refused(tmp_path, reference):
 
     run = copy_run(reference, tmp_path / "run")
     rewrite(layout.list_checkpoints(run)[-1], tensors=nan_actor)
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert "NaN" in err
-    assert snapshot(run) == before
     crafted = tmp_path / "best.safetensors"
     rewrite(reference / layout.BEST, tensors=nan_actor, dest=crafted)
     assert "NaN" in one_line_error(run_cli("eval", str(crafted), "--episodes", "1"))
@@ -488,10 +487,8 @@ OPTIMIZER_EDITS = {
 def test_impossible_adam_state_is_refused(tmp_path, reference, edit):
     run = copy_run(reference, tmp_path / "run")
     rewrite(layout.list_checkpoints(run)[-1], tensors=OPTIMIZER_EDITS[edit])
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert "step-000002000.safetensors" in err and "critic_optimizer" in err, err
-    assert snapshot(run) == before
 
 
 def drop_last_action(t):
@@ -518,10 +515,8 @@ def test_an_episode_that_does_not_fit_its_step_is_refused(
     *_, mid, final = layout.list_checkpoints(run)
     final.unlink()
     rewrite(mid, state=state, tensors=tensors)
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert "step-000001980.safetensors" in err and says in err, err
-    assert snapshot(run) == before
 
 
 def test_an_absurd_observation_in_the_buffer_is_refused(tmp_path, reference):
@@ -531,10 +526,8 @@ def test_an_absurd_observation_in_the_buffer_is_refused(tmp_path, reference):
 
     run = copy_run(reference, tmp_path / "run")
     rewrite(layout.list_checkpoints(run)[-1], tensors=absurd)
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert "buffer.next_obs holds values far outside the observation space" in err, err
-    assert snapshot(run) == before
 
 
 def test_a_file_of_a_newer_format_says_so(tmp_path, reference):
@@ -549,10 +542,8 @@ def test_a_file_of_a_newer_format_says_so(tmp_path, reference):
     latest = layout.list_checkpoints(run)[-1]
     loaded = ckpt.read(latest)
     ckpt.write(latest, dict(loaded.tensors), {**loaded.metadata, "format": "td3lab-checkpoint-4"})
-    before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run)))
+    err = refused_resume(run)
     assert "is a td3lab checkpoint of format 4; this td3lab reads format 3" in err, err
-    assert snapshot(run) == before
 
 
 # The issue's diverging run (learning rates of 1e12), small and short; an evaluation and a

@@ -4,6 +4,7 @@ each agent the update it would make alone, and a population run is exact and res
 import numpy as np
 import pytest
 import torch
+from conftest import diverging_compare
 
 from td3lab.algo.agent import TD3Agent
 from td3lab.algo.population import PopulationAgent
@@ -463,13 +464,7 @@ def test_a_member_that_diverges_stops_the_population_and_the_others_go_on(tmp_pa
     from td3lab.runfolder import layout
 
     out = tmp_path / "pop"
-    argv = ["compare", "--algos", "td3", "--seeds", "0", "--env", "Pendulum-v1",
-            "--total-steps", "600", "--grid", "critic_lr=1e12,3e-4", "--population", "on",
-            "--out", str(out), "--progress-every", "0", "--threads", "1"]  # fmt: skip
-    for item in ("learning_starts=300", "network.hidden=[32,32]", "compile=false",
-                 "buffer_size=5000", "batch_size=32", "log_every=100", "eval_every=200",
-                 "eval_episodes=2", "checkpoint_every=200"):  # fmt: skip
-        argv += ["--set", item]
+    argv = [*diverging_compare(out, "on"), "--threads", "1"]
     diverging, healthy = out / "td3__critic_lr=1e12__seed0", out / "td3__critic_lr=3e-4__seed0"
     assert main(argv) == 1
     text = capsys.readouterr().out

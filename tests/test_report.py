@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import drop_column
 
 from td3lab.cli import main
 from td3lab.config import resolve
@@ -747,12 +748,7 @@ def test_runs_written_before_the_time_limit_column_still_report(tmp_path: Path) 
     share unknown and no time-limit figure."""
     run = tmp_path / "td3__seed0"
     write_run(run, "td3", 0, np.linspace(-100, 200, 200), np.linspace(-100, 200, 20))
-    with open(run / "evals.csv") as f:
-        old = [{k: v for k, v in r.items() if k != "truncated_fraction"} for r in csv.DictReader(f)]
-    with open(run / "evals.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, list(old[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(old)
+    drop_column(run / "evals.csv", "truncated_fraction")
     out = tmp_path / "report"
     build_report([run], out=out, reps=200)
     assert (out / "report.md").is_file() and not (out / "truncated.png").exists()

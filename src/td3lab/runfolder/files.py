@@ -30,8 +30,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide run files from other users
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
+        fsync_path(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -51,19 +50,20 @@ def atomic_folder(path: Path) -> Iterator[Path]:
     try:
         yield tmp
         os.chmod(tmp, 0o755)  # mkdtemp's 0700 would hide the report from other users
-        _fsync_folder(tmp)
+        fsync_path(tmp)
         if os.path.lexists(path):
             _exchange(tmp, path)
             shutil.rmtree(tmp)  # the old folder, now under the temporary name
         else:
             os.rename(tmp, path)
-        _fsync_folder(path.parent)
+        fsync_path(path.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
-def _fsync_folder(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """fsync a file or a folder by its path (a folder: so that a rename in it is durable)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)

@@ -18,6 +18,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from td3lab.algo.agent import TD3Agent
 from td3lab.errors import UsageError
+from td3lab.runfolder.files import fsync_path
 from td3lab.train.envs import RECORD_STREAM, ActionScaler, episode_seed, make_env
 
 FORMATS = (".mp4", ".gif")
@@ -138,7 +139,7 @@ def record_video(
         }
         with _replace_when_done(result.sidecar) as tmp:
             tmp.write_text(json.dumps(sidecar, indent=2) + "\n")
-            _fsync(tmp)
+            fsync_path(tmp)
         return result
     finally:
         env.close()
@@ -205,14 +206,6 @@ def _replace_when_done(path: Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class _Sink:
@@ -315,7 +308,7 @@ class _Mp4Sink(_Sink):
             raise RuntimeError("no frames were rendered")
         writer, self._writer = self._writer, None
         writer.close()
-        _fsync(self.path)
+        fsync_path(self.path)
 
     def abort(self) -> None:
         writer, self._writer = self._writer, None
@@ -365,7 +358,7 @@ class _GifSink(_Sink):
             loop=0,
         )
         self._images, self._durations = [], []
-        _fsync(self.path)
+        fsync_path(self.path)
 
     def abort(self) -> None:
         self._images, self._durations = [], []
