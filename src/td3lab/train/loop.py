@@ -310,7 +310,6 @@ class Trainer:
         self.population: list[str] | None = None
         # What resuming leaves to change in the folder: damaged and later checkpoints.
         self._settle: tuple[list[tuple[Path, str]], list[Path]] = ([], [])
-        self._extended_config: dict[str, Any] | None = None  # config.json, once extended
 
     @property
     def step(self) -> int:
@@ -790,17 +789,16 @@ class Trainer:
         values = layout.read_config(run)
         cfg = from_dict(values)
         env_id_from_file(cfg.env_id, run / layout.CONFIG, env_id)
-        old_total, extended = cfg.total_steps, None
+        old_total = cfg.total_steps
         if total_steps is not None and total_steps != old_total:
             check_extension(cfg, total_steps, layout.resume_step(run), run)
-            extended = {**values, "total_steps": total_steps}
-            cfg = from_dict(extended)  # the new total checked as any config's is
+            # The new total checked as any config's is.
+            cfg = from_dict({**values, "total_steps": total_steps})
         precision, compile, notes = kept_arithmetic(cfg, layout.read_status(run), run)
         trainer = cls(cfg, run, progress=progress, precision=precision, compile=compile)
         trainer.notes += notes
-        if extended is not None:
+        if cfg.total_steps != old_total:
             trainer.extended_from = old_total
-            trainer._extended_config = extended
         trainer.lock = layout.lock_run(run)  # before touching any file of the run
         found = layout.list_checkpoints(run)
         later = [p for p in found if until is not None and layout.checkpoint_step(p.name) > until]
@@ -842,9 +840,10 @@ class Trainer:
             path.unlink(missing_ok=True)
         for name, header in layout.LOGS.items():
             truncate_rows(layout.log_path(run, name), header, rows[name])
-        if self._extended_config is not None:  # every check has passed: the new end
-            layout.write_config(run, self._extended_config)
-            self._extended_config = None
+        if self.extended_from is not None:  # every check has passed: the new end
+            values = layout.read_config(run)
+            if values.get("total_steps") != self.cfg.total_steps:
+                layout.write_config(run, {**values, "total_steps": self.cfg.total_steps})
         self._settle = ([], [])
 
 
