@@ -32,7 +32,8 @@ def steady_rate(src: str) -> float:
         subprocess.run(cmd, env=env, check=True, capture_output=True)
         with open(f"{tmp}/run/train.csv") as f:
             marks = [(float(r["step"]), float(r["wall_time"])) for r in csv.DictReader(f)]
-    return statistics.median((b[0] - a[0]) / (b[1] - a[1]) for a, b in zip(marks[1:], marks[2:]))
+    windows = zip(marks[1:], marks[2:], strict=False)  # consecutive rows
+    return statistics.median((b[0] - a[0]) / (b[1] - a[1]) for a, b in windows)
 
 
 def main() -> None:
