@@ -295,6 +295,41 @@ def test_files_are_written_in_an_order_that_keeps_the_folder_resumable(
     assert not (tmp_path / "escape").exists()
 
 
+def test_ctrl_c_while_the_driver_writes_what_it_took_loses_nothing(monkeypatch) -> None:
+    """The hub lets go of its messages when the driver takes them, and a task counts a file
+    as sent once the hub has it: a Ctrl-C between the take and the writes would leave --out
+    with a checkpoint that has seen more rows than its CSVs hold. The driver writes all it
+    took, then stops; a second Ctrl-C stops it at once."""
+    from td3lab.sweep import ray as backend
+
+    taken = [[("push", "run", "a1", {"n": 1}), ("push", "run", "a1", {"n": 2})], []]
+    sweep = object.__new__(backend.Sweep)
+    sweep.hub = type("Hub", (), {"take": type("Take", (), {"remote": lambda _: taken.pop(0)})()})
+    sweep.states = {"run": object()}
+    written: list[int] = []
+
+    def on_push(st: object, attempt: str, payload: dict) -> None:
+        if payload["n"] == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+        written.append(payload["n"])
+
+    sweep._on_push = on_push
+    monkeypatch.setattr(backend.ray, "get", lambda ref, timeout=None: ref)
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        sweep._drain()
+    assert written == [1, 2]
+    assert signal.getsignal(signal.SIGINT) is before
+
+    reached: list[int] = []
+    with pytest.raises(KeyboardInterrupt), backend.interrupts_held():
+        os.kill(os.getpid(), signal.SIGINT)
+        reached.append(1)
+        os.kill(os.getpid(), signal.SIGINT)
+        reached.append(2)
+    assert reached == [1]
+
+
 def test_address_pointing_at_nothing_is_one_line_and_exit_2(tmp_path) -> None:
     pytest.importorskip("ray")
     (port,) = _free_ports(1)  # nothing listens there

@@ -40,6 +40,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,6 +157,30 @@ def append_bytes(path: Path, data: bytes) -> None:
     except FileNotFoundError:
         old = b""
     atomic_write_bytes(path, old + data)
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Ctrl-C or SIGTERM waits for the end of the block, then raises KeyboardInterrupt; a
+    second one raises at once. The driver takes messages off the hub inside it: an
+    interrupt between the take and the writes would lose files that no task sends again
+    (a task counts a file as sent once the hub has it), leaving a checkpoint in --out that
+    has seen more CSV rows than --out holds."""
+    held: list[int] = []
+
+    def hold(signum: int, frame: Any) -> None:
+        if held:
+            raise KeyboardInterrupt
+        held.append(signum)
+
+    previous = {s: signal.signal(s, hold) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if held:
+        raise KeyboardInterrupt
 
 
 # ---------------------------------------------------------------------------------- task
@@ -800,15 +825,16 @@ class Sweep:
         """Write everything the tasks have sent so far; how many messages that was."""
         total = 0
         while True:
-            events = ray.get(self.hub.take.remote(), timeout=PUSH_TIMEOUT_S)
-            for kind, name, attempt, payload in events:
-                st = self.states.get(name)
-                if st is None:
-                    continue
-                if kind == "hello":
-                    self._on_hello(st, attempt, payload)
-                else:
-                    self._on_push(st, attempt, payload)
+            with interrupts_held():
+                events = ray.get(self.hub.take.remote(), timeout=PUSH_TIMEOUT_S)
+                for kind, name, attempt, payload in events:
+                    st = self.states.get(name)
+                    if st is None:
+                        continue
+                    if kind == "hello":
+                        self._on_hello(st, attempt, payload)
+                    else:
+                        self._on_push(st, attempt, payload)
             total += len(events)
             if not events:
                 return total
