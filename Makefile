@@ -17,7 +17,7 @@ OUT ?= runs/paper
 # core, as many as fit in memory, one on a GPU (measured: docs/speed.md, "Trainings side by
 # side").
 WORKERS ?= auto
-# auto: a preset's seeds train as one population where that is faster (a GPU, AMX);
+# auto: a preset's seeds train as one population where that is faster (a GPU);
 # on: always; off: one training per run (README, "Populations").
 POPULATION ?= auto
 

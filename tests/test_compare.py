@@ -507,7 +507,7 @@ def test_only_per_agent_fields_may_differ_within_a_population(fake: Path, tmp_pa
 
 
 def test_max_population_splits_evenly_and_off_trains_each_run_alone(
-    fake: Path, tmp_path: Path
+    fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from td3lab.config import resolve
 
@@ -524,9 +524,17 @@ def test_max_population_splits_evenly_and_off_trains_each_run_alone(
     assert sizes(tmp_path / "a", "--population", "on", "--max-population", "2") == [2, 2, 1]
     assert sizes(tmp_path / "b", "--population", "on") == [5]
     assert sizes(tmp_path / "c", "--population", "off") == [1] * 5
-    # auto: where populations are faster (docs/speed.md), and not elsewhere
+    # auto: on a GPU only (docs/speed.md): no CPU has measured faster, bf16 units included
     pays = compare.population_pays(resolve(algo="td3", env_id="Pendulum-v1"))
     assert sizes(tmp_path / "d") == ([5] if pays else [1] * 5)
+    from td3lab.algo import fast
+
+    monkeypatch.setattr(fast, "native_bf16", lambda device: True)
+    for precision in ("auto", "bf16"):
+        cfg = resolve(algo="td3", env_id="Pendulum-v1", sets=[f"precision={precision}"])
+        assert not compare.population_pays(cfg)
+    cuda = resolve(algo="td3", env_id="Pendulum-v1", sets=["device=cuda"])
+    assert compare.population_pays(cuda)
 
 
 def test_a_population_that_does_not_fit_is_refused_before_anything_starts(

@@ -110,8 +110,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="auto",
         help="on: runs whose configs differ only in per-agent fields (seed, learning rates, "
         "tau, gamma, noise) train together as one batched computation, a population, each "
-        "in its own run folder; auto (default): on where populations are faster (a GPU, or "
-        "a CPU with bfloat16 units), else off; off: one training per run",
+        "in its own run folder; auto (default): on where populations are faster (a GPU), "
+        "else off; off: one training per run",
     )
     p.add_argument(
         "--max-population",

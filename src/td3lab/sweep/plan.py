@@ -445,22 +445,14 @@ def _started(group: list[Planned]) -> tuple[list[Planned], list[list[Planned]]]:
 
 
 def population_pays(cfg: Any) -> bool:
-    """Whether training runs of `cfg` as one population is expected to be faster than one
-    at a time (docs/speed.md, "Populations"): on a GPU, where one agent uses a sliver of
-    the chip, and on a CPU that runs the update in bfloat16 natively, where one agent
-    leaves most of the matrix units idle. Not on a CPU in float32: there one td3 update
-    already runs at about 0.84 of the machine's float32 matrix-product bound, and
-    populations measured 0.90 × one run's agent-steps/s. Judged from the config and this
-    machine (for Ray: the driver's), without requiring the device to be here."""
+    """Whether runs of `cfg` train faster as one population than one at a time: on a GPU,
+    where one agent uses a sliver of the chip. No CPU kind has measured faster, fp32 or
+    bf16 (docs/speed.md, "Populations"), so a CPU forms them only with `--population on`.
+    Judged from the config and this machine (for Ray: the driver's)."""
     import torch
 
-    from td3lab.algo.fast import native_bf16, resolve_precision
-
     device = str(cfg.device)
-    if device.startswith("cuda") or (device == "auto" and torch.cuda.is_available()):
-        return True
-    cpu = torch.device("cpu")
-    return resolve_precision(cfg.precision, cpu) == "bf16" and native_bf16(cpu)
+    return device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
 
 
 def _fits(cfg: Any, size: int, cap: int | None, local: bool) -> int:
