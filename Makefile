@@ -18,7 +18,7 @@ OUT ?= runs/paper
 # side").
 WORKERS ?= auto
 # auto: a preset's seeds train as one population where that is faster (a GPU);
-# on: always; off: one training per run (README, "Populations").
+# on: always; off: one training per run (docs/populations.md).
 POPULATION ?= auto
 
 .PHONY: install train test lint bench clean

@@ -314,7 +314,7 @@ def test_exported_policy_loads_with_the_documented_snippet(tmp_path):
     cwd = os.getcwd()
     os.chdir(tmp_path)
     try:
-        exec(snippet, scope)  # the README's code, as a user would paste it
+        exec(snippet, scope)  # the documented code, as a user would paste it
     finally:
         os.chdir(cwd)
     _, agent, _ = load_agent(policy_file(run, "last"))
