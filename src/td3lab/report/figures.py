@@ -18,6 +18,7 @@ from td3lab.report.metrics import (
     MIN_SEEDS_FOR_CI,
     PAPER_FIGURE,
     GroupMetrics,
+    RunMetrics,
     paper_table2,
 )
 
@@ -119,72 +120,79 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
     """Paper's Figures 2-5: return per training episode, its moving average, σ, threshold."""
     # Seeds without a finished episode yet have nothing to draw; the others share a prefix.
     with_episodes = [m for m in gm.runs if m.smoothed.size]
-    runs = [m.run for m in with_episodes]
-    n = gm.smoothed.size
     fig = Figure(figsize=(9, 5))
     ax = fig.add_subplot()
-    episodes = np.arange(n)
-    if n:
-        raw = np.asarray([r.episodes["return"][:n] for r in runs])
-        smooth = np.asarray([m.smoothed[:n] for m in with_episodes])
-        sigma = np.asarray([r.episodes["exploration_sigma"][:n] for r in runs]).mean(axis=0)
-        many = len(runs) > 1
-        band = len(runs) >= MIN_SEEDS_FOR_CI
-        ax.plot(
-            episodes,
-            raw.mean(axis=0),
-            color="tab:blue",
-            lw=0.6,
-            alpha=0.5,
-            label="return per episode" + (" (mean over seeds)" if many else ""),
-        )
-        _band(
-            ax,
-            episodes,
-            smooth,
-            "tab:blue",
-            f"moving average ({window} episodes)"
-            + (", mean over seeds" if many else "")
-            + (" and 95% band" if band else ""),
-            reps,
-        )
-        for p in gm.inflections:
-            ax.plot(p.index, gm.smoothed[p.index], "o", color="black", ms=5, zorder=5)
-        if gm.inflections:
-            ax.plot([], [], "o", color="black", ms=5, label="inflection points")
-        _threshold(ax, threshold)
-        ax2 = ax.twinx()
-        ax2.plot(episodes, sigma, color="tab:orange", lw=1.2, label="exploration σ")
-        ax2.set_ylabel("exploration σ")
-        ax2.set_ylim(0, max(0.05, float(np.nanmax(sigma)) * 1.3) if sigma.size else 1)
-        lines = ax.get_legend_handles_labels()
-        lines2 = ax2.get_legend_handles_labels()
-        # Below the axes: a learning curve fills its axes corner to corner.
-        ax.legend(
-            lines[0] + lines2[0],
-            lines[1] + lines2[1],
-            loc="upper center",
-            bbox_to_anchor=(0.5, -0.13),
-            ncol=3,
-            fontsize=8,
-        )
+    if gm.smoothed.size:
+        _training_curves(ax, gm, with_episodes, window, threshold, reps)
     else:
-        ax.text(
-            0.5,
-            0.5,
-            "no finished training episode yet",
-            ha="center",
-            transform=ax.transAxes,
-        )
+        ax.text(0.5, 0.5, "no finished training episode yet", ha="center", transform=ax.transAxes)
     figure = PAPER_FIGURE.get(gm.group.algo)
     paper = f" (paper's Figure {figure})" if figure else ""
-    title = f"{gm.group.label}: return per training episode, {len(runs)} seed(s){paper}"
+    title = f"{gm.group.label}: return per training episode, {len(with_episodes)} seed(s){paper}"
     ax.set_title(_wrap(title, TITLE_CHARS))
     ax.set_xlabel("training episode")
     ax.set_ylabel("return")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return _png(fig)
+
+
+def _training_curves(
+    ax,
+    gm: GroupMetrics,
+    with_episodes: list[RunMetrics],
+    window: int,
+    threshold: float | None,
+    reps: int,
+) -> None:
+    """The training figure's curves over the episodes every seed has: the mean return, its
+    moving average with a band, the inflection points, the threshold and σ."""
+    runs = [m.run for m in with_episodes]
+    n = gm.smoothed.size
+    episodes = np.arange(n)
+    raw = np.asarray([r.episodes["return"][:n] for r in runs])
+    smooth = np.asarray([m.smoothed[:n] for m in with_episodes])
+    sigma = np.asarray([r.episodes["exploration_sigma"][:n] for r in runs]).mean(axis=0)
+    many = len(runs) > 1
+    band = len(runs) >= MIN_SEEDS_FOR_CI
+    ax.plot(
+        episodes,
+        raw.mean(axis=0),
+        color="tab:blue",
+        lw=0.6,
+        alpha=0.5,
+        label="return per episode" + (" (mean over seeds)" if many else ""),
+    )
+    _band(
+        ax,
+        episodes,
+        smooth,
+        "tab:blue",
+        f"moving average ({window} episodes)"
+        + (", mean over seeds" if many else "")
+        + (" and 95% band" if band else ""),
+        reps,
+    )
+    for p in gm.inflections:
+        ax.plot(p.index, gm.smoothed[p.index], "o", color="black", ms=5, zorder=5)
+    if gm.inflections:
+        ax.plot([], [], "o", color="black", ms=5, label="inflection points")
+    _threshold(ax, threshold)
+    ax2 = ax.twinx()
+    ax2.plot(episodes, sigma, color="tab:orange", lw=1.2, label="exploration σ")
+    ax2.set_ylabel("exploration σ")
+    ax2.set_ylim(0, max(0.05, float(np.nanmax(sigma)) * 1.3) if sigma.size else 1)
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    # Below the axes: a learning curve fills its axes corner to corner.
+    ax.legend(
+        lines[0] + lines2[0],
+        lines[1] + lines2[1],
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.13),
+        ncol=3,
+        fontsize=8,
+    )
 
 
 def comparison_figure(
@@ -202,18 +210,7 @@ def comparison_figure(
     colors = colors or group_colors(metrics)
     fig = Figure(figsize=(10, 5))
     ax = fig.add_subplot()
-    curves = []
-    for gm in metrics:
-        color = colors[gm.group.label]
-        evals = [m.run.evals for m in gm.runs if m.run.evals["step"].size]
-        if not evals:
-            continue
-        if against == "steps":
-            x, ys = align_on_x([(e["step"], e["return_mean"]) for e in evals])
-        else:
-            x, ys = _on_common_time([(e["wall_time"], e["return_mean"]) for e in evals])
-        if x.size:
-            curves.append((gm, color, x, ys, len(evals)))
+    curves = _eval_curves(metrics, against, colors)
     scale, unit = (
         (1.0, "")
         if against == "steps"
@@ -250,6 +247,26 @@ def comparison_figure(
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0)
     fig.tight_layout()
     return _png(fig), paper_drawn
+
+
+def _eval_curves(
+    metrics: list[GroupMetrics], against: str, colors: dict[str, tuple]
+) -> list[tuple[GroupMetrics, tuple, np.ndarray, np.ndarray, int]]:
+    """Per group with evaluations: its colour, the steps (or times) every seed has, the
+    seeds' returns there, and how many seeds have evaluations at all."""
+    curves = []
+    for gm in metrics:
+        color = colors[gm.group.label]
+        evals = [m.run.evals for m in gm.runs if m.run.evals["step"].size]
+        if not evals:
+            continue
+        if against == "steps":
+            x, ys = align_on_x([(e["step"], e["return_mean"]) for e in evals])
+        else:
+            x, ys = _on_common_time([(e["wall_time"], e["return_mean"]) for e in evals])
+        if x.size:
+            curves.append((gm, color, x, ys, len(evals)))
+    return curves
 
 
 def truncated_figure(
