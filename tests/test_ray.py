@@ -301,6 +301,7 @@ def test_ctrl_c_while_the_driver_writes_what_it_took_loses_nothing(monkeypatch) 
     with a checkpoint that has seen more rows than its CSVs hold. The driver writes all it
     took, then stops; a second Ctrl-C stops it at once."""
     from td3lab.sweep import ray as backend
+    from td3lab.sweep.ray import driver
 
     taken = [[("push", "run", "a1", {"n": 1}), ("push", "run", "a1", {"n": 2})], []]
     sweep = object.__new__(backend.Sweep)
@@ -314,7 +315,7 @@ def test_ctrl_c_while_the_driver_writes_what_it_took_loses_nothing(monkeypatch) 
         written.append(payload["n"])
 
     sweep._on_push = on_push
-    monkeypatch.setattr(backend.ray, "get", lambda ref, timeout=None: ref)
+    monkeypatch.setattr(driver.ray, "get", lambda ref, timeout=None: ref)
     before = signal.getsignal(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt):
         sweep._drain()
