@@ -39,7 +39,9 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from run import TreeRss, machine, rate_summary, windows  # noqa: E402
+from common import rate_summary, windows  # noqa: E402
+from host import machine  # noqa: E402
+from memory import TreeRss  # noqa: E402
 
 from td3lab.config import resolve  # noqa: E402
 from td3lab.runfolder import layout  # noqa: E402
