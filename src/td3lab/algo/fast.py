@@ -200,12 +200,13 @@ def critic_stage(
     critic_adam: AdamState,
     sums: torch.Tensor,
 ) -> None:
-    """A critic-only update, from the batch to the new weights and the logged sums."""
+    """A critic-only update, from the batch to the new weights and the logged sums (`[4]`,
+    or `[K, 4]` for K agents)."""
     minimize = backward_in_forward_dtypes(adam_minimize(critic_adam), precision)
     with autocast(precision, batch.obs.device):
         stats = td3.update_critics(nets, cfg, batch, noise, minimize, members)
     with torch.no_grad():
-        sums[:3] += stats
+        sums[..., :3] += stats
 
 
 def full_stage(
@@ -218,33 +219,29 @@ def full_stage(
     critic_adam: AdamState,
     actor_adam: AdamState,
     sums: torch.Tensor,
+    taus: tuple[td3.Tau, td3.Tau] | None = None,
 ) -> None:
     """A critic update, then the actor update and the soft update of the targets."""
     critic_stage(nets, cfg, precision, batch, noise, members, critic_adam, sums)
     minimize = backward_in_forward_dtypes(adam_minimize(actor_adam), precision)
     with autocast(precision, batch.obs.device):
-        actor_loss = td3.update_actor_and_targets(nets, cfg, batch.obs, minimize)
+        actor_loss = td3.update_actor_and_targets(nets, cfg, batch.obs, minimize, taus)
     with torch.no_grad():
-        sums[3] += actor_loss
+        sums[..., 3] += actor_loss
 
 
 class Compiled:
-    """The two stages as torch.compile graphs, one pair per agent (see `own_code`), each
-    compiled on its first call. If compiling fails, `failed` says why and the caller runs
-    eagerly from then on. A population passes its own stages."""
+    """The two stages as torch.compile graphs, one pair per agent or population (see
+    `own_code`), each compiled on its first call. If compiling fails, `failed` says why and
+    the caller runs eagerly from then on."""
 
-    def __init__(
-        self,
-        device: torch.device,
-        critic: types.FunctionType = critic_stage,
-        full: types.FunctionType = full_stage,
-    ) -> None:
+    def __init__(self, device: torch.device) -> None:
         # Trace torch.autograd.grad into the graph, so that each stage is one graph.
         if hasattr(torch._dynamo.config, "trace_autograd_ops"):
             torch._dynamo.config.trace_autograd_ops = True
         options = compile_options(device)
-        self.critic = self._first_call(own_code(critic), options)
-        self.full = self._first_call(own_code(full), options)
+        self.critic = self._first_call(own_code(critic_stage), options)
+        self.full = self._first_call(own_code(full_stage), options)
         self.seconds = 0.0  # wall time of the first calls, which compile
         self.failed: str | None = None
 

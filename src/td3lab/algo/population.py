@@ -4,9 +4,10 @@
 Every weight, target, Adam moment and statistic of the K agents is one tensor with the
 agents stacked along its member dimension (`Actor` and `Critics` with `agents=K`), so one
 update is the same handful of batched matrix products as one agent's, K times larger. The
-update is `td3`'s, stage for stage, on `[K, B, ·]` batches: each agent's loss depends on
-its own weights only, so the gradient of their sum is every agent's own gradient, and
-Adam and the soft update are elementwise, with each agent's lr and τ on its members.
+update is `td3`'s own, run by `fast`'s stages on `[K, B, ·]` batches: each agent's loss
+depends on its own weights only, so the gradient of their sum is every agent's own
+gradient, and Adam and the soft update are elementwise, with each agent's lr and τ on its
+members.
 
 The K `TD3Agent`s the population is built from stay the agents of their runs: their
 generators draw the smoothing noise, their counters and update statistics are kept
@@ -44,102 +45,6 @@ class Scalars(NamedTuple):
 def can_share(configs: Sequence[Config]) -> bool:
     """Whether these configs may train as one population."""
     return len({population_key(c.to_dict()) for c in configs}) == 1
-
-
-# ---------------------------------------------------------------- the update, batched
-def update_critics(
-    nets: td3.Networks,
-    scalars: Scalars,
-    batch: Batch,
-    noise: torch.Tensor | None,
-    minimize: td3.Minimize,
-    members: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """One critic step of every agent; returns `[K, 3]`: loss, mean Q, disagreement."""
-    # Target: smoothed target action, min over each agent's target critics drawn (all by
-    # default), no bootstrap past a terminal.
-    with torch.no_grad():
-        y = td3.td_target(
-            nets, scalars, batch.rewards, batch.next_obs, batch.terminated, noise, members
-        )
-
-    # Critics: each agent's sum over its critics of their mean squared errors to its y.
-    q = nets.critics(batch.obs, batch.actions, batch_stats=True)  # [N, K, B]
-    losses = ((q - y) ** 2).mean(dim=-1).sum(dim=0)
-    q = q.detach()
-    if q.shape[0] > 1:
-        disagreement = q.std(dim=0).mean(dim=-1)
-    else:
-        disagreement = torch.zeros_like(losses)
-    stats = torch.stack([losses.detach(), q.mean(dim=(0, 2)), disagreement], dim=1)
-    minimize(losses.sum())
-    return stats
-
-
-def update_actor_and_targets(
-    nets: td3.Networks,
-    taus: tuple[list[torch.Tensor], list[torch.Tensor]],
-    obs: torch.Tensor,
-    minimize: td3.Minimize,
-) -> torch.Tensor:
-    """One actor step of every agent, then the soft updates; returns the actor losses `[K]`."""
-    # Actor: maximise Q_1(s, μ(s)); the critic is only differentiated through, not trained.
-    action = nets.actor(obs, batch_stats=True)
-    losses = -nets.critics.q1(obs, action, detach_params=True, batch_stats=False).mean(dim=-1)
-    minimize(losses.sum())
-
-    # Targets: Polyak average of the weights with each agent's τ, copy of the statistics.
-    soft_update(nets.actor_target, nets.actor, taus[0])
-    soft_update(nets.critics_target, nets.critics, taus[1])
-    return losses.detach()
-
-
-@torch.no_grad()
-def soft_update(target: nn.Module, source: nn.Module, taus: list[torch.Tensor]) -> None:
-    """θ' ← τθ + (1 − τ)θ' with τ per member (`taus`: one tensor per parameter)."""
-    for t, s, tau in zip(target.parameters(), source.parameters(), taus, strict=True):
-        t.lerp_(s, tau)
-    for t, s in zip(target.buffers(), source.buffers(), strict=True):
-        t.copy_(s)
-
-
-def critic_stage(
-    nets: td3.Networks,
-    scalars: Scalars,
-    precision: str,
-    batch: Batch,
-    noise: torch.Tensor | None,
-    members: torch.Tensor | None,
-    critic_adam: fast.AdamState,
-    sums: torch.Tensor,
-) -> None:
-    """A critic-only update of every agent, with the logged sums `[K, 4]`."""
-    minimize = fast.backward_in_forward_dtypes(fast.adam_minimize(critic_adam), precision)
-    with fast.autocast(precision, batch.obs.device):
-        stats = update_critics(nets, scalars, batch, noise, minimize, members)
-    with torch.no_grad():
-        sums[:, :3] += stats
-
-
-def full_stage(
-    nets: td3.Networks,
-    scalars: Scalars,
-    taus: tuple[list[torch.Tensor], list[torch.Tensor]],
-    precision: str,
-    batch: Batch,
-    noise: torch.Tensor | None,
-    members: torch.Tensor | None,
-    critic_adam: fast.AdamState,
-    actor_adam: fast.AdamState,
-    sums: torch.Tensor,
-) -> None:
-    """A critic update of every agent, then the actor updates and the soft updates."""
-    critic_stage(nets, scalars, precision, batch, noise, members, critic_adam, sums)
-    minimize = fast.backward_in_forward_dtypes(fast.adam_minimize(actor_adam), precision)
-    with fast.autocast(precision, batch.obs.device):
-        losses = update_actor_and_targets(nets, taus, batch.obs, minimize)
-    with torch.no_grad():
-        sums[:, 3] += losses
 
 
 # ---------------------------------------------------------------- the population
@@ -250,7 +155,7 @@ class PopulationAgent:
         self._act = fast.acting(self._layers, spec, self.device)
         self._compiled: fast.Compiled | None = None
         if cfg.compile and first.compiled:
-            self._compiled = fast.Compiled(self.device, critic_stage, full_stage)
+            self._compiled = fast.Compiled(self.device)
         self._share_engine()
 
     def networks(self) -> dict[str, nn.Module]:
@@ -292,8 +197,8 @@ class PopulationAgent:
             try:
                 if full:
                     self._compiled.full(
-                        *args, self.taus, self.precision, batch, noise, members,
-                        critic_adam, actor_adam, self.sums,
+                        *args, self.precision, batch, noise, members, critic_adam,
+                        actor_adam, self.sums, self.taus,
                     )  # fmt: skip
                 else:
                     self._compiled.critic(
@@ -305,12 +210,14 @@ class PopulationAgent:
                 self._share_engine()
         if self._compiled is None:
             if full:
-                full_stage(
-                    *args, self.taus, self.precision, batch, noise, members, critic_adam,
-                    actor_adam, self.sums,
+                fast.full_stage(
+                    *args, self.precision, batch, noise, members, critic_adam, actor_adam,
+                    self.sums, self.taus,
                 )  # fmt: skip
             else:
-                critic_stage(*args, self.precision, batch, noise, members, critic_adam, self.sums)
+                fast.critic_stage(
+                    *args, self.precision, batch, noise, members, critic_adam, self.sums
+                )
         self.updates += 1
         for agent in self.agents:
             agent.updates += 1

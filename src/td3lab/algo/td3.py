@@ -1,14 +1,16 @@
 """The TD3 update (Fujimoto et al., 2018, Algorithm 1) in plain eager PyTorch: the reference.
 
 DDPG is the same update with one critic, a policy delay of 1 and no target smoothing, as
-in Stable-Baselines3; N critics are one ensemble. `fast` runs these functions compiled
+in Stable-Baselines3; N critics are one ensemble. A population of K agents runs the same
+functions on `[K, B, ·]` batches: the losses are then `[K]`, one per agent, and their sum
+is minimised, whose gradient is each agent's own. `fast` runs these functions compiled
 and in bfloat16, with its own Adam, and is tested against them; nothing here knows it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import torch
 
@@ -27,6 +29,11 @@ class Batch(NamedTuple):
     terminated: torch.Tensor
 
 
+# τ of the soft update: a number, or one tensor per parameter that broadcasts against it
+# (a population's agents each with its own τ on its own members).
+Tau = float | Sequence[torch.Tensor]
+
+
 class Networks(NamedTuple):
     actor: Actor
     critics: Critics
@@ -36,7 +43,7 @@ class Networks(NamedTuple):
 
 def td_target(
     nets: Networks,
-    cfg: Config,
+    cfg: Config | Any,
     rewards: torch.Tensor,
     next_obs: torch.Tensor,
     terminated: torch.Tensor,
@@ -45,7 +52,8 @@ def td_target(
 ) -> torch.Tensor:
     """y = r + γ (1 − terminated) min_{i ∈ M} Q'_i(s', clip(μ'(s') + clip(σε, −c, c), −1, 1)),
     with ε the standard normal draws `noise` (None: no smoothing) and M the critics that the
-    boolean mask `members` `[N]` marks (None: all N)."""
+    boolean mask `members` `[N]` (`[N, K]`) marks (None: all N). `cfg` is a Config, or a
+    population's per-agent scalars as tensors that broadcast over its rows."""
     next_actions = nets.actor_target(next_obs)
     if noise is not None:
         clip = cfg.target_noise_clip
@@ -61,35 +69,39 @@ def td_target(
 def critic_loss(
     nets: Networks, obs: torch.Tensor, actions: torch.Tensor, y: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Σ_i mean_b (Q_i(s, a) − y)², and the critics' estimates `[N, B]`."""
+    """Σ_i mean_b (Q_i(s, a) − y)² (`[K]` for K agents), and the critics' estimates `[N, B]`
+    (`[N, K, B]`)."""
     q = nets.critics(obs, actions, batch_stats=True)
-    return ((q - y) ** 2).mean(dim=-1).sum(), q
+    return ((q - y) ** 2).mean(dim=-1).sum(dim=0), q
 
 
 def actor_loss(nets: Networks, obs: torch.Tensor) -> torch.Tensor:
-    """−mean_b Q_1(s, μ(s)), with gradients to the actor's weights only."""
+    """−mean_b Q_1(s, μ(s)) (`[K]` for K agents), with gradients to the actor's weights only."""
     action = nets.actor(obs, batch_stats=True)
-    return -nets.critics.q1(obs, action, detach_params=True, batch_stats=False).mean()
+    return -nets.critics.q1(obs, action, detach_params=True, batch_stats=False).mean(dim=-1)
 
 
 @torch.no_grad()
-def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: Tau) -> None:
     """θ' ← τθ + (1 − τ)θ' for parameters; buffers (running statistics) are copied."""
-    for t, s in zip(target.parameters(), source.parameters(), strict=True):
-        t.lerp_(s, tau)
+    params = list(zip(target.parameters(), source.parameters(), strict=True))
+    taus = [tau] * len(params) if isinstance(tau, int | float) else tau
+    for (t, s), tau_p in zip(params, taus, strict=True):
+        t.lerp_(s, tau_p)
     for t, s in zip(target.buffers(), source.buffers(), strict=True):
         t.copy_(s)
 
 
 def update_critics(
     nets: Networks,
-    cfg: Config,
+    cfg: Config | Any,
     batch: Batch,
     noise: torch.Tensor | None,
     minimize: Minimize,
     members: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """One critic step; returns (loss, mean Q, critic disagreement) for the logs."""
+    """One critic step; returns (loss, mean Q, critic disagreement) for the logs (`[K, 3]`
+    for K agents)."""
     # Target: smoothed target action, min over the target critics drawn (all by default),
     # no bootstrap past a terminal.
     with torch.no_grad():
@@ -98,23 +110,29 @@ def update_critics(
     # Critics: sum over critics of each one's mean squared error to y (batch norm trains).
     loss, q = critic_loss(nets, batch.obs, batch.actions, y)
     q = q.detach()
-    disagreement = q.std(dim=0).mean() if q.shape[0] > 1 else torch.zeros_like(q[0, 0])
-    stats = torch.stack([loss.detach(), q.mean(), disagreement])
-    minimize(loss)
+    disagreement = q.std(dim=0).mean(dim=-1) if q.shape[0] > 1 else torch.zeros_like(loss)
+    stats = torch.stack([loss.detach(), q.mean(dim=(0, -1)), disagreement], dim=-1)
+    minimize(loss.sum())
     return stats
 
 
 def update_actor_and_targets(
-    nets: Networks, cfg: Config, obs: torch.Tensor, minimize: Minimize
+    nets: Networks,
+    cfg: Config | Any,
+    obs: torch.Tensor,
+    minimize: Minimize,
+    taus: tuple[Tau, Tau] | None = None,
 ) -> torch.Tensor:
-    """One actor step, then the soft update of both targets; returns the actor loss."""
+    """One actor step, then the soft update of both targets; returns the actor loss (`[K]`
+    for K agents). `taus`: the actor's and the critics' τ where they are not `cfg.tau`."""
     # Actor: maximise Q_1(s, μ(s)); the critic is only differentiated through, not trained.
     loss = actor_loss(nets, obs)
-    minimize(loss)
+    minimize(loss.sum())
 
     # Targets: Polyak average of the weights, copy of the batch-norm statistics.
-    soft_update(nets.actor_target, nets.actor, cfg.tau)
-    soft_update(nets.critics_target, nets.critics, cfg.tau)
+    actor_tau, critics_tau = taus or (cfg.tau, cfg.tau)
+    soft_update(nets.actor_target, nets.actor, actor_tau)
+    soft_update(nets.critics_target, nets.critics, critics_tau)
     return loss.detach()
 
 
