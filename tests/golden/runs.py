@@ -6,9 +6,10 @@ code's shape changed no result (tests/test_golden.py checks the fp32-eager ones)
 
 Runs go through the `td3lab train` command, so that they mean the same before and after
 the modules move. Wall-clock columns are dropped: they are the only ones that may differ.
-Rows are kept per machine kind (`machine()`: the CPU and its vector instructions, the torch
-version): float32 products round differently on AVX2, AVX-512 and AMX, so another kind of
-CPU trains a slightly different run, and the test skips where nothing was recorded.
+Rows are kept per machine kind (`machine()`: the CPU, its family and model, its vector
+instructions, the torch version): float32 products round differently on AVX2, AVX-512 and
+AMX, and even on two models with the same instructions, so another kind of CPU trains a
+slightly different run, and the test skips where nothing was recorded.
 One PyTorch thread: batch norm's reductions round differently when split over two, and a
 second thread would wait on the test worker beside it (`make test` runs one per core).
 """
@@ -50,24 +51,36 @@ RUNS = {
 }
 
 
-def machine() -> str:
-    """`amd-epyc-avx2-torch2.13.0`: the kind of machine whose rows these are."""
+def machine(model: bool = True) -> str:
+    """`amd-epyc-f25-m17-avx512f-torch2.13.0`: the kind of machine whose rows these are.
+    Two models of one vendor's CPU with the same vector instructions can still round
+    differently (their libraries pick other kernels), so the kind names the CPU family and
+    model; `model=False` gives the older names without them, under which rows recorded
+    before are kept."""
     import torch
 
-    model, flags = "cpu", set()
+    name, flags, ids = "cpu", set(), {}
     with open("/proc/cpuinfo") as f:
         for line in f:
-            if line.startswith("model name") and model == "cpu":
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key == "model name" and name == "cpu":
+                name = value.strip()
+            elif key in ("cpu family", "model") and key not in ids:
+                ids[key] = value.strip()
+            elif key == "flags":
+                flags = set(value.split())
     isa = next((x for x in ("amx_bf16", "avx512f", "avx2") if x in flags), "baseline")
-    slug = "".join(c if c.isalnum() else "-" for c in f"{model} {isa}".lower())
+    family = f"f{ids.get('cpu family', '')} m{ids.get('model', '')}" if model else ""
+    slug = "".join(c if c.isalnum() else "-" for c in f"{name} {family} {isa}".lower())
     return f"{'-'.join(filter(None, slug.split('-')))}-torch{torch.__version__.split('+')[0]}"
 
 
 def recorded(mode: str, name: str) -> Path:
-    return HERE / machine() / mode / name
+    """Where this machine's rows are: under its kind, else under its kind's older name."""
+    specific = HERE / machine() / mode / name
+    legacy = HERE / machine(model=False) / mode / name
+    return specific if specific.is_dir() or not legacy.is_dir() else legacy
 
 
 def train(name: str, mode: str, out: Path) -> None:
