@@ -118,7 +118,7 @@ def record(name: str, mode: str) -> None:
     """Train `name` and keep its rows (wall-clock columns dropped) under HERE/mode/name."""
     with tempfile.TemporaryDirectory() as tmp:
         train(name, mode, Path(tmp) / "run")
-        target = recorded(mode, name)
+        target = HERE / machine() / mode / name  # never under an older name
         target.mkdir(parents=True, exist_ok=True)
         for log in LOGS:
             kept = rows(Path(tmp) / "run", log)
