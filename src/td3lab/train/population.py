@@ -33,8 +33,9 @@ from td3lab.errors import Diverged, RunFailed, UsageError
 from td3lab.runfolder import layout
 from td3lab.train.envs import env_id_from_file, make_env
 from td3lab.train.evaluation import evaluate, evaluate_population
-from td3lab.train.loop import Interrupted, Trainer, catch_signals
+from td3lab.train.loop import Trainer
 from td3lab.train.memory import check_fits
+from td3lab.train.signals import Interrupted, catch_signals
 
 
 class Population:
