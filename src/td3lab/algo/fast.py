@@ -148,20 +148,25 @@ def adam_state(optimizer: torch.optim.Adam) -> AdamState:
             state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
     states = [optimizer.state[p] for p in params]
-    beta1, beta2 = group["betas"]
-    t = float(states[0]["step"]) + 1
-    corrections = torch.tensor(
-        [group["lr"] / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=params[0].device
-    )
+    betas = tuple(group["betas"])
     return AdamState(
         params,
         [s["exp_avg"] for s in states],
         [s["exp_avg_sq"] for s in states],
         [s["step"] for s in states],
-        (beta1, beta2),
+        betas,
         group["eps"],
-        corrections,
+        adam_corrections(states[0]["step"], betas, group["lr"], params[0].device),
     )
+
+
+def adam_corrections(
+    step: torch.Tensor, betas: tuple[float, float], lr: float, device: torch.device
+) -> torch.Tensor:
+    """`AdamState.corrections` for the step after `step` steps: lr / (1 − β1^t), √(1 − β2^t)."""
+    beta1, beta2 = betas
+    t = float(step) + 1
+    return torch.tensor([lr / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=device)
 
 
 def adam_minimize(adam: AdamState) -> td3.Minimize:

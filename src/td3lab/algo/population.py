@@ -66,11 +66,8 @@ class Moments:
         self.eps = group["eps"]
 
     def state(self) -> fast.AdamState:
-        beta1, beta2 = self.betas
-        t = float(self.steps[0]) + 1
-        corrections = torch.tensor(
-            [1 / (1 - beta1**t), (1 - beta2**t) ** 0.5], device=self.params[0].device
-        )
+        # The lrs multiply in per member, so the step size's lr is 1.
+        corrections = fast.adam_corrections(self.steps[0], self.betas, 1.0, self.params[0].device)
         return fast.AdamState(
             self.params,
             self.exp_avgs,
