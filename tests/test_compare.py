@@ -20,7 +20,9 @@ from td3lab.config import from_dict, resolve
 from td3lab.errors import UsageError
 from td3lab.report.runs import group_runs, load_run
 from td3lab.runfolder import layout
+from td3lab.sweep import jobs as sweep_jobs
 from td3lab.sweep import plan as compare
+from td3lab.sweep import process, schedule
 from td3lab.sweep.progress import Tally
 
 # A stand-in for `td3lab train` that writes config.json and run.json the way the trainer
@@ -88,7 +90,7 @@ def fake(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     script = tmp_path / "fake_train.py"
     script.write_text(FAKE_TRAIN)
     log = tmp_path / "calls.jsonl"
-    monkeypatch.setattr(compare, "TRAIN_COMMAND", [sys.executable, str(script)])
+    monkeypatch.setattr(process, "TRAIN_COMMAND", [sys.executable, str(script)])
     monkeypatch.setenv("FAKE_LOG", str(log))
     monkeypatch.delenv("FAKE_FAIL", raising=False)
     monkeypatch.delenv("FAKE_STOP", raising=False)
@@ -116,14 +118,14 @@ def test_every_pair_runs_once_then_is_skipped(
 ) -> None:
     monkeypatch.setenv("OMP_NUM_THREADS", "7")  # the workers' own limit must replace this
     out = tmp_path / "cmp"
-    workers = 2 if compare.cpu_cores() >= 2 else 1
+    workers = 2 if schedule.cpu_cores() >= 2 else 1
     assert run_compare(out, "--workers", str(workers)) == 0
     printed = capsys.readouterr().out
     names = sorted(p.name for p in out.iterdir() if p.name != "logs")
     assert names == ["ddpg__seed0", "ddpg__seed1", "td3__seed0", "td3__seed1"]
     first = calls(fake)
     assert len(first) == 4
-    threads = str(compare.cpu_cores() // workers)
+    threads = str(schedule.cpu_cores() // workers)
     for call in first:
         argv = call["argv"]
         assert "--no-progress" in argv and argv[argv.index("--threads") + 1] == threads
@@ -154,7 +156,7 @@ def test_workers_auto_is_one_training_per_core_that_fits(
 
     from td3lab.train import loop, memory
 
-    cores = compare.cpu_cores()
+    cores = schedule.cpu_cores()
     out = tmp_path / "cmp"
     monkeypatch.setattr(memory, "available_host", lambda: None)  # as if memory were ample
     assert run_compare(out, "--workers", "auto") == 0
@@ -188,7 +190,7 @@ def test_runs_train_seed_by_seed(
     """Every preset's seed 0 before any seed 1: a comparison stopped part-way still has
     every preset to compare (`auto` where populations do not pay, as on a CPU without
     bfloat16 units). Within a seed the dearer preset starts first: td3's two critics."""
-    monkeypatch.setattr(compare, "population_pays", lambda cfg: False)
+    monkeypatch.setattr(sweep_jobs, "population_pays", lambda cfg: False)
     assert run_compare(tmp_path / "cmp", "--workers", "1", population=population) == 0
     order = [(c["argv"][c["argv"].index("--algo") + 1], c["argv"][c["argv"].index("--seed") + 1])
              for c in calls(fake)]  # fmt: skip
@@ -206,17 +208,17 @@ def test_within_a_seed_the_most_work_left_starts_first(
         population="off", max_population=None,
     )  # fmt: skip
     runs = compare.plan(args)
-    cost = {p.algo: compare.step_cost(from_dict(p.config), 3, 1) for p in runs}
+    cost = {p.algo: schedule.step_cost(from_dict(p.config), 3, 1) for p in runs}
     assert cost["td3-new-layers"] > cost["td3-3c"] > cost["ddpg"]
     names = lambda jobs: [job[0].folder.name for job in jobs]  # noqa: E731
-    assert names(compare.populations(runs, args)) == [
+    assert names(sweep_jobs.populations(runs, args)) == [
         "td3-new-layers__seed0", "td3-3c__seed0", "ddpg__seed0",
         "td3-new-layers__seed1", "td3-3c__seed1", "ddpg__seed1",
     ]  # fmt: skip
     ckpts = layout.checkpoint_dir(tmp_path / "cmp" / "td3-new-layers__seed1")
     ckpts.mkdir(parents=True)
     (ckpts / layout.checkpoint_name(2900)).write_bytes(b"")
-    assert names(compare.populations(runs, args))[3:] == [
+    assert names(sweep_jobs.populations(runs, args))[3:] == [
         "td3-3c__seed1",
         "ddpg__seed1",
         "td3-new-layers__seed1",
@@ -227,9 +229,9 @@ def test_within_a_seed_the_most_work_left_starts_first(
     def broken(env_id: str) -> tuple[int, int]:
         raise RuntimeError(f"{env_id}: the simulator did not start")
 
-    monkeypatch.setattr(compare, "env_dims", broken)
+    monkeypatch.setattr(schedule, "env_dims", broken)
     for local in (True, False):
-        assert names(compare.populations(runs, args, local=local))[:3] == [
+        assert names(sweep_jobs.populations(runs, args, local=local))[:3] == [
             "td3-new-layers__seed0", "td3-3c__seed0", "ddpg__seed0"
         ]  # fmt: skip
 
@@ -427,7 +429,7 @@ def test_real_comparison_then_report(tmp_path: Path) -> None:
     cmd = [
         sys.executable, "-m", "td3lab", "compare", "--algos", "ddpg,td3", "--seeds", "0,1",
         "--env", "Pendulum-v1", "--total-steps", "2000", "--out", str(out),
-        "--workers", str(min(2, compare.cpu_cores())),
+        "--workers", str(min(2, schedule.cpu_cores())),
         "--set", "network.hidden=[32,32]", "--set", "learning_starts=500",
         "--set", "eval_every=1000", "--set", "eval_episodes=2", "--set", "batch_size=64",
     ]  # fmt: skip
@@ -525,16 +527,16 @@ def test_max_population_splits_evenly_and_off_trains_each_run_alone(
     assert sizes(tmp_path / "b", "--population", "on") == [5]
     assert sizes(tmp_path / "c", "--population", "off") == [1] * 5
     # auto: on a GPU only (docs/speed.md): no CPU has measured faster, bf16 units included
-    pays = compare.population_pays(resolve(algo="td3", env_id="Pendulum-v1"))
+    pays = sweep_jobs.population_pays(resolve(algo="td3", env_id="Pendulum-v1"))
     assert sizes(tmp_path / "d") == ([5] if pays else [1] * 5)
     from td3lab.algo import fast
 
     monkeypatch.setattr(fast, "native_bf16", lambda device: True)
     for precision in ("auto", "bf16"):
         cfg = resolve(algo="td3", env_id="Pendulum-v1", sets=[f"precision={precision}"])
-        assert not compare.population_pays(cfg)
+        assert not sweep_jobs.population_pays(cfg)
     cuda = resolve(algo="td3", env_id="Pendulum-v1", sets=["device=cuda"])
-    assert compare.population_pays(cuda)
+    assert sweep_jobs.population_pays(cuda)
 
 
 def test_a_population_that_does_not_fit_is_refused_before_anything_starts(

@@ -1,6 +1,10 @@
 """`td3lab compare`: train every (preset, grid values, seed) into its own run folder, with
 the local executor or on a Ray cluster (`td3lab.sweep`). Rerunning the same command skips
-finished runs and resumes unfinished ones."""
+finished runs and resumes unfinished ones.
+
+Here the command line becomes the sweep's typed `CompareOptions`, and the executor gets
+`cli.train.job_arguments`, which makes each of its jobs into `td3lab train`'s command line:
+the sweep (a layer below cli) imports neither cli nor argparse's Namespace."""
 
 from __future__ import annotations
 
@@ -8,7 +12,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from td3lab.cli.train import job_arguments
 from td3lab.errors import UsageError
+from td3lab.sweep.options import CompareOptions
 
 RAY_ONLY = {
     "address": "--address",
@@ -38,13 +44,39 @@ def _check_backend_options(args: argparse.Namespace) -> None:
         raise UsageError("--workers applies to --backend local; with Ray use --max-concurrent")
 
 
+def options(args: argparse.Namespace) -> CompareOptions:
+    """compare's parsed command line as the sweep takes it."""
+    return CompareOptions(
+        algos=args.algos,
+        seeds=args.seeds,
+        grid=tuple(args.grid),
+        sets=tuple(args.sets),
+        env_id=args.env_id,
+        total_steps=args.total_steps,
+        config=args.config,
+        device=args.device,
+        out=args.out,
+        population=args.population,
+        max_population=args.max_population,
+        workers=args.workers,
+        threads=args.threads,
+        address=args.address,
+        max_concurrent=args.max_concurrent,
+        max_retries=args.max_retries,
+        transfer=args.transfer,
+        progress_every=args.progress_every,
+        dry_run=args.dry_run,
+        argv=tuple(getattr(args, "argv", ["compare"])),
+    )
+
+
 def run_compare(args: argparse.Namespace) -> int:
     _check_backend_options(args)
     if getattr(args, "backend", "local") == "ray":
-        return ray_backend().run(args)
+        return ray_backend().run(options(args), command=job_arguments)
     from td3lab.sweep import local
 
-    return local.run(args)
+    return local.run(options(args), command=job_arguments)
 
 
 RAY_INSTALL_HINT = "--backend ray needs Ray, an optional extra: pip install 'td3lab[ray]'"
@@ -70,6 +102,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "cluster (--backend ray). Rerun the same command to skip finished runs and continue "
         "unfinished ones. Then: td3lab report OUT.",
     )
+    _add_run_arguments(p)
+    _add_executor_arguments(p)
+    _add_ray_arguments(p)
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        metavar="SECONDS",
+        help="progress of the job and of each running run this often, when not on a terminal "
+        "(default 60; a terminal gets a bar; 0: none)",
+    )
+    p.add_argument("--dry-run", action="store_true", help="print the plan and start nothing")
+    p.set_defaults(func=run_compare)
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """What the runs are: presets, seeds, grid, config, and where they go."""
     p.add_argument("--algos", required=True, help="comma-separated presets, e.g. ddpg,td3,td3-3c")
     p.add_argument("--seeds", default="0", help="seeds: 0,1,2 or 0-4 (default 0)")
     p.add_argument("--env", dest="env_id", help="Gymnasium environment id (default: the preset's)")
@@ -98,6 +146,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=Path("runs/compare"),
         help="parent of the run folders",
     )
+
+
+def _add_executor_arguments(p: argparse.ArgumentParser) -> None:
+    """How they train: the executor, populations, workers and threads."""
     p.add_argument(
         "--backend",
         choices=("local", "ray"),
@@ -131,6 +183,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="PyTorch threads per training (local default: cores // workers; ray default 1, "
         "and the CPUs each task declares)",
     )
+
+
+def _add_ray_arguments(p: argparse.ArgumentParser) -> None:
     ray = p.add_argument_group("--backend ray (docs/ray.md)")
     ray.add_argument(
         "--address",
@@ -155,12 +210,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "end), shared (every node sees --out at the same path), auto (default: shared where "
         "the node sees it)",
     )
-    p.add_argument(
-        "--progress-every",
-        type=float,
-        metavar="SECONDS",
-        help="progress of the job and of each running run this often, when not on a terminal "
-        "(default 60; a terminal gets a bar; 0: none)",
-    )
-    p.add_argument("--dry-run", action="store_true", help="print the plan and start nothing")
-    p.set_defaults(func=run_compare)

@@ -1,137 +1,156 @@
 """`td3lab compare --backend local`: the sweep's jobs as `td3lab train` processes here,
 `--workers` at a time. A job is one run, or a population of runs trained as one
-computation (`plan.populations`). Each limits its PyTorch threads so that workers × threads never
-exceeds the cores: oversubscribed trainings slow each other down far more than they gain
-(docs/speed.md)."""
+computation (`jobs.populations`). Each limits its PyTorch threads so that workers × threads
+never exceeds the cores: oversubscribed trainings slow each other down far more than they
+gain (docs/speed.md)."""
 
 from __future__ import annotations
 
-import argparse
 import signal
 import subprocess
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from td3lab.runfolder import layout
-from td3lab.sweep.plan import (
-    Planned,
-    auto_workers,
-    child_env,
-    cpu_cores,
-    job_argv,
-    job_name,
-    last_line,
-    launch_argv,
-    plan,
+from td3lab.sweep import process
+from td3lab.sweep.jobs import job_name, populations
+from td3lab.sweep.options import CompareOptions
+from td3lab.sweep.plan import Planned, plan
+from td3lab.sweep.process import child_env, last_line, launch_argv, raise_interrupt
+from td3lab.sweep.progress import (
+    JobProgress,
+    Tally,
     plan_line,
     population_line,
-    populations,
     print_plan,
     print_warnings,
-    progress_every,
-    raise_interrupt,
-    threads_per_run,
 )
-from td3lab.sweep.progress import JobProgress, Tally
+from td3lab.sweep.schedule import auto_workers, cpu_cores, progress_every, threads_per_run
+from td3lab.sweep.trainjob import Command, prepare_population, train_job
 from td3lab.text import duration
 
 POLL_S = 0.2
 INTERRUPT_GRACE_S = 30.0
 
+Arguments = Callable[[list[Planned]], list[str]]  # a job's `td3lab train` arguments
 
-def run(args: argparse.Namespace) -> int:
-    """Train the sweep's runs here; the exit status: 0 when every run finished."""
-    if args.workers is None:
-        args.workers = 1
+
+def run(options: CompareOptions, command: Command) -> int:
+    """Train the sweep's runs here; the exit status: 0 when every run finished. `command`
+    makes each job's `td3lab train` arguments (cli's `job_arguments`)."""
+    if options.workers is None:
+        options = replace(options, workers=1)
     cores = cpu_cores()
-    threads_per_run(args, cores, 1)  # refuse an impossible split before planning
-    every = progress_every(args)
-    runs = plan(args)
-    out = Path(args.out)
+    threads_per_run(options, cores, 1)  # refuse an impossible split before planning
+    every = progress_every(options)
+    runs = plan(options)
+    out = Path(options.out)
     todo = [p for p in runs if p.to_train]
-    jobs = populations(todo, args)
-    wanted = auto_workers(jobs, cores, args.threads) if args.workers == "auto" else args.workers
+    jobs = populations(todo, options)
+    auto = options.workers == "auto"
+    wanted = auto_workers(jobs, cores, options.threads) if auto else options.workers
     workers = max(1, min(wanted, len(jobs)))
-    threads = threads_per_run(args, cores, workers)
+    threads = threads_per_run(options, cores, workers)
     plan_text = f"{workers} worker(s) × {threads} thread(s) on {cores} core(s)"
     print(f"{plan_line(runs, out)}; {plan_text if todo else 'nothing to run'}", flush=True)
     print_warnings(runs)
     if any(len(job) > 1 for job in jobs):
         print(f"  {population_line(jobs)}", flush=True)
-    if args.dry_run:
+    if options.dry_run:
         print_plan(runs, jobs)
         return 0
 
-    env = child_env(threads)
     logs = layout.sweep_logs(out)
     logs.mkdir(parents=True, exist_ok=True)
     lock = layout.lock_sweep(out)  # held until this process exits
-    layout.record_command(out, getattr(args, "argv", ["compare"]))
+    layout.record_command(out, list(options.argv))
     if todo:
         shown = f"progress every {every:g} s" if every else "no progress lines"
         print(f"  each run's log: {logs}/RUN.log; {shown}", flush=True)
-
-    tally = Tally(runs, out)
-    progress = JobProgress(runs, every)
-    tally.say = progress.say
-    tally.skip_finished(runs)
-
-    pending = deque(jobs)
-    running: dict[subprocess.Popen, tuple[list[Planned], float, Path]] = {}
-    previous = signal.signal(signal.SIGTERM, raise_interrupt)
+    pool = Pool(runs, jobs, out, every, workers)
     try:
-        while pending or running:
-            while pending and len(running) < workers:
-                job = pending.popleft()
-                log = layout.sweep_log(out, job_name(job))
-                argv = job_argv(job, args, threads)
-                with open(log, "a", encoding="utf-8") as f:
-                    f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
-                    f.flush()
-                    # Dying with this process: a killed compare leaves no training behind.
-                    proc = subprocess.Popen(
-                        launch_argv(argv),
-                        stdout=f,
-                        stderr=subprocess.STDOUT,
-                        stdin=subprocess.DEVNULL,
-                        env=env,
-                    )
-                running[proc] = (job, time.monotonic(), log)
-            time.sleep(POLL_S)
-            progress.tick([p for job, _, _ in running.values() for p in job])
-            for proc in [q for q in running if q.poll() is not None]:
-                job, started, log = running.pop(proc)
-                elapsed = duration(time.monotonic() - started)
-                for p in job:
-                    if tally.resumes_alone(job, p, f"exit {proc.returncode}"):
-                        pending.append([p])  # its population is gone
-                        continue
-                    tally.ended(
-                        p,
-                        proc.returncode == 0,
-                        elapsed,
-                        last_line(log),
-                        f"exit {proc.returncode}",
-                        log=log,
-                    )
-    except KeyboardInterrupt:
-        _stop(running)
-        print(
-            f"td3lab compare: interrupted; {sum(len(j) for j, _, _ in running.values())} "
-            "run(s) stopped. "
-            "Rerun the same command to continue.",
-            file=sys.stderr,
-        )
-        return 130
+        stopped = pool.train(lambda job: command(train_job(job, options, threads)), threads)
     finally:
-        progress.close()
-        signal.signal(signal.SIGTERM, previous)
         if lock is not None:
             lock.close()
-    return tally.summary()
+    return pool.tally.summary() if stopped is None else stopped
+
+
+class Pool:
+    """The jobs as processes here, `workers` at a time, each ending judged by its run.json."""
+
+    def __init__(
+        self, runs: list[Planned], jobs: list[list[Planned]], out: Path, every: float, workers: int
+    ) -> None:
+        self.out, self.workers = out, workers
+        self.tally = Tally(runs, out)
+        self.progress = JobProgress(runs, every)
+        self.tally.say = self.progress.say
+        self.tally.skip_finished(runs)
+        self.pending = deque(jobs)
+        self.running: dict[subprocess.Popen, tuple[list[Planned], float, Path]] = {}
+
+    def train(self, arguments: Arguments, threads: int) -> int | None:
+        """Run every job, `arguments(job)` its `td3lab train` arguments; None once all have
+        ended, 130 when interrupted."""
+        env = child_env(threads)
+        previous = signal.signal(signal.SIGTERM, raise_interrupt)
+        try:
+            while self.pending or self.running:
+                while self.pending and len(self.running) < self.workers:
+                    self._start(self.pending.popleft(), arguments, env)
+                time.sleep(POLL_S)
+                self.progress.tick([p for job, _, _ in self.running.values() for p in job])
+                self._reap()
+        except KeyboardInterrupt:
+            _stop(self.running)
+            print(
+                f"td3lab compare: interrupted; {sum(len(j) for j, _, _ in self.running.values())} "
+                "run(s) stopped. "
+                "Rerun the same command to continue.",
+                file=sys.stderr,
+            )
+            return 130
+        finally:
+            self.progress.close()
+            signal.signal(signal.SIGTERM, previous)
+        return None
+
+    def _start(self, job: list[Planned], arguments: Arguments, env: dict[str, str]) -> None:
+        log = layout.sweep_log(self.out, job_name(job))
+        prepare_population(job)
+        argv = [*process.TRAIN_COMMAND, *arguments(job)]
+        with open(log, "a", encoding="utf-8") as f:
+            f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
+            f.flush()
+            # Dying with this process: a killed compare leaves no training behind.
+            proc = subprocess.Popen(
+                launch_argv(argv),
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+            )
+        self.running[proc] = (job, time.monotonic(), log)
+
+    def _reap(self) -> None:
+        """Judge the jobs that have ended; a member whose population is gone trains on alone."""
+        for proc in [q for q in self.running if q.poll() is not None]:
+            job, started, log = self.running.pop(proc)
+            elapsed = duration(time.monotonic() - started)
+            exit_text = f"exit {proc.returncode}"
+            for p in job:
+                if self.tally.resumes_alone(job, p, exit_text):
+                    self.pending.append([p])  # its population is gone
+                    continue
+                self.tally.ended(
+                    p, proc.returncode == 0, elapsed, last_line(log), exit_text, log=log
+                )
 
 
 def _stop(running: dict[subprocess.Popen, Any]) -> None:

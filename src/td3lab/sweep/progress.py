@@ -1,5 +1,6 @@
-"""What a sweep shows while it runs and when it ends, for either executor: the job's and
-each run's progress, one line per run as it ends, and the summary."""
+"""What a sweep shows, for either executor: its plan before it starts (the runs, the jobs,
+the config warnings), the job's and each run's progress while it runs, one line per run as
+it ends, and the summary."""
 
 from __future__ import annotations
 
@@ -17,6 +18,77 @@ def _steps(p: Planned) -> str:
     done = layout.read_status(p.folder).get("steps_done", 0)
     total = p.config.get("total_steps", "?")
     return f"{done:,}/{total:,}" if isinstance(done, int) and isinstance(total, int) else "?"
+
+
+def config_warnings(runs: list[Planned]) -> list[str]:
+    """Each config warning (`config.warnings_for`) once, with how many runs it concerns."""
+    from td3lab.config import from_dict, warnings_for
+
+    found: dict[str, int] = {}
+    for p in runs:
+        for w in warnings_for(from_dict(p.config)):
+            found[w] = found.get(w, 0) + 1
+    return [f"{w} ({n} of {len(runs)} runs)" for w, n in found.items()]
+
+
+def plan_line(runs: list[Planned], out: Path) -> str:
+    """`td3lab compare: 15 run(s) into OUT: 3 finished, 1 unfinished, 11 new`."""
+    counts = {s: sum(p.state == s for p in runs) for s in ("finished", "unfinished", "new")}
+    diverged = sum(p.state == "diverged" for p in runs)
+    extends = extension_line(runs)
+    return (
+        f"td3lab compare: {len(runs)} run(s) into {out}: {counts['finished']} finished, "
+        f"{counts['unfinished']} unfinished, {counts['new']} new"
+        + (f", {diverged} diverged (skipped)" if diverged else "")
+        + (f"; {extends}" if extends else "")
+    )
+
+
+def extension_line(runs: list[Planned]) -> str | None:
+    """`extends 15 runs from 300,000 to 1,000,000 steps`, by the totals they had; None when
+    no run is extended."""
+    groups: dict[tuple[int, int], int] = {}
+    for p in runs:
+        if p.extends_from is not None:
+            key = (p.extends_from, p.total_steps)
+            groups[key] = groups.get(key, 0) + 1
+    parts = [
+        f"{n} run{'s' if n > 1 else ''} from {old:,} to {new:,} steps"
+        for (old, new), n in sorted(groups.items())
+    ]
+    return f"extends {', '.join(parts)}" if parts else None
+
+
+def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
+    """What --dry-run prints: the finished runs, then the jobs in the order they start,
+    each run with its state, its steps so far and its folder."""
+    for p in runs:
+        if p.state == "finished":
+            print(f"  {p.label}: finished -> {p.folder}")
+        elif p.state == "diverged":
+            print(f"  {p.label}: {diverged_text(p)}")
+    for i, job in enumerate(jobs, 1):
+        together = f" (population of {len(job)})" if len(job) > 1 else ""
+        for p in job:
+            done = layout.resume_step(p.folder) if p.state == "unfinished" else 0
+            steps = f", resumes at {done:,}/{p.total_steps:,} steps" if done else ""
+            if p.extends_from is not None:
+                steps += f", extends from {p.extends_from:,}"
+            print(f"  {i}. {p.label}: {p.state}{steps}{together} -> {p.folder}")
+
+
+def print_warnings(runs: list[Planned]) -> None:
+    for warning in config_warnings(runs):
+        print(f"td3lab compare: warning: {warning}", file=sys.stderr, flush=True)
+
+
+def population_line(jobs: list[list[Planned]]) -> str:
+    """`populations: 5 jobs (3, 3, 3, 3, 3 runs); each trains its runs as one computation`."""
+    sizes = ", ".join(str(len(job)) for job in jobs)
+    return (
+        f"populations: {len(jobs)} job(s) of {sizes} run(s); each trains its runs as one "
+        "batched computation (--population off: one training per run)"
+    )
 
 
 class JobProgress:

@@ -3,7 +3,6 @@ them on Ctrl-C. The driver is the only writer of --out."""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import signal
 import sys
@@ -21,23 +20,22 @@ import td3lab
 from td3lab.runfolder import layout
 from td3lab.runfolder.files import atomic_write_bytes
 from td3lab.runfolder.transfer import checkpoint_names, folder_snapshot, write_files
-from td3lab.sweep import plan as planning
+from td3lab.sweep.jobs import job_name
+from td3lab.sweep.options import CompareOptions
 from td3lab.sweep.plan import Planned
+from td3lab.sweep.process import last_line, raise_interrupt
 from td3lab.sweep.progress import Tally, job_line, projection_line
 from td3lab.sweep.ray.hub import Hub
 from td3lab.sweep.ray.node import TrainingDied, train_task
 from td3lab.sweep.ray.protocol import (
     CALL_TIMEOUT_S,
-    CONFIG,
     INTERRUPT_GRACE_S,
     POLL_S,
     PUSH_TIMEOUT_S,
-    RUN,
     Hello,
     Progress,
     Push,
     TaskSpec,
-    run_placeholder,
 )
 from td3lab.sweep.ray.runs import (
     AttemptRecord,
@@ -47,6 +45,7 @@ from td3lab.sweep.ray.runs import (
     retry_note,
     started_line,
 )
+from td3lab.sweep.trainjob import Command, prepare_population, train_job
 from td3lab.text import duration
 
 
@@ -105,13 +104,15 @@ class Sweep:
 
     def __init__(
         self,
-        args: argparse.Namespace,
+        options: CompareOptions,
         runs: list[Planned],
         jobs: list[list[Planned]],
         out: Path,
         opts: Options,
+        command: Command,
     ) -> None:
-        self.args, self.runs, self.out, self.opts = args, runs, out, opts
+        self.options, self.runs, self.out, self.opts = options, runs, out, opts
+        self.command = command
         self.tally = Tally(runs, out)
         self.pending = list(jobs)
         todo = [p for job in jobs for p in job]
@@ -119,7 +120,8 @@ class Sweep:
         self.running: dict[str, RunState] = {}
         self.token = uuid.uuid4().hex
         self.marker = layout.shared_marker(self.token)
-        self.config_toml = Path(args.config).read_bytes() if args.config is not None else None
+        config = options.config
+        self.config_toml = Path(config).read_bytes() if config is not None else None
         self.last_progress = time.monotonic()
         self.start = {p.folder.name: layout.resume_step(p.folder) for p in todo}
         self.projected = False
@@ -127,20 +129,21 @@ class Sweep:
 
     # ---------------------------------------------------------------- setup
     def _spec(self, job: list[Planned]) -> TaskSpec:
-        args, threads = self.args, self.opts.threads
-        config = CONFIG if args.config is not None else None
+        """The task of a job. Which of its trainings runs, the new or the resumed, only the
+        node knows (a retry finds what the last attempt sent back)."""
+        options, threads = self.options, self.opts.threads
         if len(job) == 1:
-            (p,) = job
-            new = planning.train_args(p, args, threads, RUN, config, state="new")
-            resume = planning.train_args(p, args, threads, RUN, config, state="unfinished")
+            new = train_job(job, options, threads, resume=False)
+            resume = train_job(job, options, threads, resume=True)
         else:  # a population: every member's folder holds its config.json from here on
-            folders = [run_placeholder(i) for i in range(len(job))]
-            new = resume = planning.job_args(job, args, threads, folders)
+            prepare_population(job)
+            new = resume = train_job(job, options, threads)
         return TaskSpec(
-            name=planning.job_name(job),
+            name=job_name(job),
             members=[p.folder.name for p in job],
-            new_args=new,
-            resume_args=resume,
+            new=new,
+            resume=resume,
+            command=self.command,
             threads=threads,
             config_toml=self.config_toml,
             out=str(self.out.resolve()),
@@ -238,7 +241,7 @@ class Sweep:
         try:
             result = ray.get(ref, timeout=CALL_TIMEOUT_S)
             rc = result.returncode
-            why = planning.last_line(layout.sweep_log(self.out, st.log))
+            why = last_line(layout.sweep_log(self.out, st.log))
             return (rc == 0, why, f"exit {rc}")
         except ray.exceptions.TaskCancelledError:
             return (False, "cancelled", "cancelled")
@@ -300,7 +303,7 @@ class Sweep:
     # ---------------------------------------------------------------- the loop
     def run(self) -> int:
         marker = self._start()
-        previous = signal.signal(signal.SIGTERM, planning.raise_interrupt)
+        previous = signal.signal(signal.SIGTERM, raise_interrupt)
         try:
             self._loop()
         except KeyboardInterrupt:

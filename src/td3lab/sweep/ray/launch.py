@@ -1,9 +1,8 @@
-"""From compare's arguments to a sweep on the cluster: the options, the plan's first lines,
+"""From compare's options to a sweep on the cluster: the Ray options, the plan's first lines,
 the connection to Ray (refused in one line before anything is written) and the sweep lock."""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import signal
@@ -17,39 +16,46 @@ import ray
 
 from td3lab.errors import UsageError
 from td3lab.runfolder import layout
-from td3lab.sweep import plan as planning
-from td3lab.sweep.plan import Planned
-from td3lab.sweep.progress import Tally
+from td3lab.sweep.jobs import populations
+from td3lab.sweep.options import CompareOptions
+from td3lab.sweep.plan import Planned, plan
+from td3lab.sweep.progress import Tally, plan_line, population_line, print_plan, print_warnings
 from td3lab.sweep.ray.driver import Options, Sweep, task_gpus
 from td3lab.sweep.ray.protocol import DEFAULT_RETRIES
+from td3lab.sweep.schedule import progress_every
+from td3lab.sweep.trainjob import Command
 
 CONNECT_TIMEOUT_S = 5.0  # the TCP check of --address
 INIT_TIMEOUT_S = 60.0  # ray.init after the TCP check answered
 
 
-def options(args: argparse.Namespace) -> Options:
-    threads = 1 if args.threads is None else args.threads
+def ray_options(options: CompareOptions) -> Options:
+    """compare's Ray options, checked (one line for the first that is wrong)."""
+    threads = 1 if options.threads is None else options.threads
     if threads < 1:
         raise UsageError("--threads must be at least 1")
-    if args.max_concurrent is not None and args.max_concurrent < 1:
+    if options.max_concurrent is not None and options.max_concurrent < 1:
         raise UsageError("--max-concurrent must be at least 1")
-    retries = DEFAULT_RETRIES if args.max_retries is None else args.max_retries
+    retries = DEFAULT_RETRIES if options.max_retries is None else options.max_retries
     if retries < 0:
         raise UsageError("--max-retries must be 0 or more")
-    every = planning.progress_every(args)
+    every = progress_every(options)
     return Options(
         threads=threads,
-        max_concurrent=args.max_concurrent,
+        max_concurrent=options.max_concurrent,
         retries=retries,
         progress_every=every,
-        transfer=args.transfer or "auto",
+        transfer=options.transfer or "auto",
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    opts = options(args)
-    runs = planning.plan(args)
-    planning.print_warnings(runs)
+def run(options: CompareOptions, command: Command) -> int:
+    """Train the sweep's runs on the cluster; the exit status: 0 when every run finished.
+    `command` makes each job's `td3lab train` arguments (cli's `job_arguments`); the nodes
+    call it, in their own folders."""
+    opts = ray_options(options)
+    runs = plan(options)
+    print_warnings(runs)
     for p in runs:
         device = str(p.config.get("device", "cpu"))
         if device.startswith("cuda:"):
@@ -57,32 +63,32 @@ def run(args: argparse.Namespace) -> int:
                 f"{p.label}: device {device}: with --backend ray use --device cuda "
                 "(Ray gives each run its own GPU)"
             )
-    out = Path(args.out)
+    out = Path(options.out)
     todo = [p for p in runs if p.to_train]
-    jobs = planning.populations(todo, args, local=False)
-    head = planning.plan_line(runs, out)
+    jobs = populations(todo, options, local=False)
+    head = plan_line(runs, out)
     per_run = f"each task {opts.threads} CPU(s) × {opts.threads} thread(s)"
     if any(task_gpus(p) for p in todo):
         per_run += " + 1 GPU"
     if any(len(job) > 1 for job in jobs):
-        head += f"\n  {planning.population_line(jobs)}; one Ray task each"
-    if args.dry_run or not todo:
+        head += f"\n  {population_line(jobs)}; one Ray task each"
+    if options.dry_run or not todo:
         print(f"{head}; " + (f"Ray: {per_run}" if todo else "nothing to run"), flush=True)
-        if args.dry_run:
-            planning.print_plan(runs, jobs)
+        if options.dry_run:
+            print_plan(runs, jobs)
             return 0
         tally = Tally(runs, out)
         tally.skip_finished(runs)
         return tally.summary()
 
-    where = connect(args.address)  # refused here: nothing written yet
+    where = connect(options.address)  # refused here: nothing written yet
     try:
         _describe_cluster(head, where, per_run, opts, todo)
         layout.sweep_logs(out).mkdir(parents=True, exist_ok=True)
         lock = layout.lock_sweep(out)
-        layout.record_command(out, getattr(args, "argv", ["compare"]))
+        layout.record_command(out, list(options.argv))
         try:
-            return Sweep(args, runs, jobs, out, opts).run()
+            return Sweep(options, runs, jobs, out, opts, command).run()
         finally:
             if lock is not None:
                 lock.close()

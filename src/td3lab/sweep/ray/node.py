@@ -13,6 +13,7 @@ import tempfile
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +22,9 @@ import ray
 import td3lab
 from td3lab.runfolder import layout
 from td3lab.runfolder.transfer import checkpoint_names
-from td3lab.sweep import plan as planning
+from td3lab.sweep.process import TRAIN_MODULE, child_env, launch_argv
 from td3lab.sweep.ray.protocol import (
     CALL_TIMEOUT_S,
-    CONFIG,
     DEFAULT_RETRIES,
     HEARTBEAT_S,
     INTERRUPT_GRACE_S,
@@ -37,7 +37,6 @@ from td3lab.sweep.ray.protocol import (
     Push,
     TaskResult,
     TaskSpec,
-    run_placeholder,
 )
 from td3lab.sweep.ray.sending import MemberFolder, Signature, status_last
 
@@ -203,15 +202,20 @@ class Attempt:
 
     # The training ------------------------------------------------------------------------
     def _argv(self) -> list[str]:
+        """The training's argv after the interpreter: the job the driver made, resumed when
+        every folder here holds its run, moved into this node's folders and --config file."""
         resume = all(layout.is_run_folder(m.folder) for m in self.members)
-        args = self.spec.resume_args if resume else self.spec.new_args
-        swap = {run_placeholder(i): str(m.folder) for i, m in enumerate(self.members)}
-        swap[CONFIG] = str(self.config_file)
-        return ["-m", "td3lab", "train", *(swap.get(a, a) for a in args)]
+        job = self.spec.resume if resume else self.spec.new
+        here = replace(
+            job,
+            runs=tuple(m.folder for m in self.members),
+            config=self.config_file if job.config is not None else None,
+        )
+        return [*TRAIN_MODULE, *self.spec.command(here)]
 
     def _train(self) -> TaskResult:
         argv = self._argv()
-        env = planning.child_env(self.spec.threads)
+        env = child_env(self.spec.threads)
         header = (
             f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} [ray: node {self.node}, "
             f"attempt {self.id}] {' '.join([sys.executable, *argv])}\n"
@@ -224,7 +228,7 @@ class Attempt:
             # Through the launcher: a Ray worker runs with SIGINT blocked, and the training
             # must see the SIGINT that asks it to checkpoint, and die with the worker.
             self.proc = subprocess.Popen(
-                planning.launch_argv([sys.executable, *argv]),
+                launch_argv([sys.executable, *argv]),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,

@@ -1,8 +1,10 @@
 """The messages between a task, the hub and the driver, and the clock they keep.
 
 Ray moves them with pickle, so they hold only plain values: strings, numbers, bytes, lists
-and dicts of those, and the dataclasses below. A run file travels as its raw bytes and is
-never unpickled: checkpoints stay safetensors files, read by safetensors.
+and dicts of those, and the dataclasses below (a `TrainJob` among them). The one function,
+a task's `command`, travels by reference: its module's name and its own, imported on the
+node from the same td3lab. A run file travels as its raw bytes and is never unpickled:
+checkpoints stay safetensors files, read by safetensors.
 
 A task says `Hello` once for each of its runs, receives the run's folder (a `Folder`, through
 Ray's object store), then sends `Push`es; the hub hands both to the driver as `Event`s. The
@@ -14,9 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-# Placeholders in the train arguments for what only the node knows.
-RUN = "@RUN@"
-CONFIG = "@CONFIG@"
+from td3lab.sweep.trainjob import Command, TrainJob
 
 POLL_S = 0.5  # driver: how often it takes what the tasks sent
 SCAN_S = 1.0  # task: how often it looks for a new checkpoint
@@ -33,21 +33,19 @@ DEFAULT_RETRIES = 3
 Folder = dict[str, bytes]
 
 
-def run_placeholder(i: int) -> str:
-    """The train argument that stands for member i's folder on the node."""
-    return RUN if i == 0 else f"@RUN{i}@"
-
-
 @dataclass
 class TaskSpec:
     """What a task trains: one job, a run or a population of runs."""
 
     name: str  # the job's: its log and its temporary folder on the node
-    members: list[str]  # each run's folder name; member i is `run_placeholder(i)`
-    new_args: list[str]  # the train arguments when the folders hold no run yet
-    resume_args: list[str]  # and when every folder holds one
+    members: list[str]  # each run's folder name, in the order of the jobs' runs
+    # The training as the driver's --out holds the folders: when they hold no run yet, and
+    # when every one holds one. The node trains one of them in its own folders.
+    new: TrainJob
+    resume: TrainJob
+    command: Command  # a TrainJob's `td3lab train` arguments (cli's)
     threads: int
-    config_toml: bytes | None  # the --config file, stood for by CONFIG
+    config_toml: bytes | None  # the --config file, which the node writes for the job
     out: str  # --out, resolved on the driver
     transfer: str  # --transfer: auto, stream or shared
     marker: str  # the name of the marker file in the sweep's logs...
