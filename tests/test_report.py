@@ -408,6 +408,25 @@ def test_solved_takes_a_full_window_of_training_episodes(tmp_path, episodes, rea
     assert gm.runs[0].reach_episode == reached
 
 
+def test_a_report_needs_only_the_runs_metric_files(reference: Path, tmp_path: Path) -> None:
+    """A published result keeps each run's config.json, run.json and CSVs, not its
+    checkpoints, best policy or TensorBoard files: its report is the same from those alone."""
+    import shutil
+
+    whole, kept = tmp_path / "whole" / "run", tmp_path / "kept" / "run"
+    shutil.copytree(reference, whole)
+    kept.mkdir(parents=True)
+    for name in layout.METRIC_FILES:
+        shutil.copy2(whole / name, kept / name)
+    assert {p.name for p in whole.iterdir()} > layout.METRIC_FILES  # the rest stays behind
+    for folder in (whole.parent, kept.parent):
+        assert main(["report", str(folder)]) == 0
+    for name in ("report.md", "summary.csv", "summary.json"):
+        a = (whole.parent / "report" / name).read_text().replace(str(whole.parent), "OUT")
+        b = (kept.parent / "report" / name).read_text().replace(str(kept.parent), "OUT")
+        assert a == b, name
+
+
 def test_single_run_folder(synthetic: Path, tmp_path: Path) -> None:
     run = synthetic / "td3-3c__seed1"
     assert main(["report", str(run), "--out", str(tmp_path / "r")]) == 0

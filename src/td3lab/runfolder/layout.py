@@ -48,6 +48,9 @@ LOGS: dict[str, list[str]] = {
 OWN_NAMES = frozenset(
     {CONFIG, STATUS, LOCK, TENSORBOARD, CHECKPOINTS, BEST, *(f"{name}.csv" for name in LOGS)}
 )
+# What a published result keeps of each run (docs/results/): all that `td3lab report`
+# reads. Checkpoints, the best policy and TensorBoard files stay behind.
+METRIC_FILES = frozenset({CONFIG, STATUS, *(f"{name}.csv" for name in LOGS)})
 STATUSES = ("running", "finished", "interrupted", "failed", "diverged")
 
 # What compare keeps beside the run folders under --out.
@@ -181,6 +184,14 @@ class Status:
         value = self.get(key)
         ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
         return value if ok else None
+
+    @property
+    def population(self) -> list[str] | None:
+        """The one reader of a run's population: the folder names of the members it trained
+        with, itself included, in their order; None for a run that trained alone (no list,
+        a list of one, or a value of the wrong type)."""
+        names = self.names("population")
+        return names if names is not None and len(names) > 1 else None
 
     @property
     def state(self) -> str:
