@@ -42,7 +42,7 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float
     best = int(np.argmax(ev["return_mean"])) if ev["return_mean"].size else None
     scale = gm.scale
     # Typed reads: a hand-edited run.json's value of the wrong type is unknown (empty).
-    population = status.names("population")
+    population = status.population
     return {
         "group": gm.group.label,
         "algo": run.algo,
@@ -133,7 +133,7 @@ def total_wall_time(metrics: list[GroupMetrics]) -> float | None:
     total = 0.0
     for gm in metrics:
         for m in gm.runs:
-            population = m.run.status.names("population")
+            population = m.run.status.population
             key = (str(m.run.path.parent), *population) if population else (str(m.run.path),)
             if key in seen or not math.isfinite(m.wall_time):
                 continue
