@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import struct
 import subprocess
@@ -742,3 +743,14 @@ def test_finished_runs_asked_for_more_steps_are_extended(
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "total_steps=5000" in err and "only be extended" in err and err.count("\n") == 1
+
+
+def test_a_training_imports_the_td3lab_that_started_it(monkeypatch) -> None:
+    """A compare run from a source tree starts its trainings on that tree's td3lab: the
+    child's PYTHONPATH begins with the folder that holds the package."""
+    import td3lab
+    from td3lab.sweep.process import child_env
+
+    monkeypatch.delenv("PYTHONPATH", raising=False)
+    first = Path(child_env(1)["PYTHONPATH"].split(os.pathsep)[0])
+    assert first / "td3lab" == Path(td3lab.__file__).resolve().parent
