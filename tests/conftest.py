@@ -29,8 +29,11 @@ def pytest_configure(config: pytest.Config) -> None:
     fast.prepare_process(torch.device("cpu"))
 
 
-# A tiny run: small networks and short phases, so that a real run takes seconds.
+# A tiny run: small networks and short phases, so that a real run takes seconds. Eager:
+# a compile costs a tiny run more than it saves (the tests of compile ask for it).
 SMALL = [
+    "--set",
+    "compile=false",
     "--set",
     "network.hidden=[32,32]",
     "--set",
@@ -91,6 +94,7 @@ def small_args() -> list[str]:
 # The run that the checkpoint and hardening tests resume, damage and compare against: td3 on
 # Pendulum-v1 for 2,000 steps, checkpoints at steps that fall mid-episode.
 RESUME_SETS = [
+    "compile=false",
     "network.hidden=[32,32]",
     "learning_starts=300",
     "buffer_size=5000",
