@@ -521,7 +521,7 @@ def test_a_resumed_run_keeps_the_precision_it_trained_with(tmp_path):
             "this machine)"
         ]
     finally:
-        trainer._close_logs()
+        trainer.close_logs()
     r = run_cli("train", "--resume", str(run), "--total-steps", "600")
     assert r.returncode == 0, r.stderr
     assert f"precision=auto would pick {here}" in r.stderr

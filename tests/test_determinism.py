@@ -4,7 +4,7 @@ import torch
 from conftest import SMALL, run_cli
 
 from td3lab.config import resolve
-from td3lab.train.loop import Trainer
+from td3lab.train.loop import Loop, Trainer
 
 
 def rows(path):
@@ -79,7 +79,7 @@ def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch):
         "log_every=25",
     ]
     ahead = []
-    original = Trainer._can_collect_ahead
+    original = Loop._can_collect_ahead
     runs = []
     for in_order in (True, False):
 
@@ -88,7 +88,7 @@ def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch):
             ahead.append(allowed)
             return allowed
 
-        monkeypatch.setattr(Trainer, "_can_collect_ahead", counted)
+        monkeypatch.setattr(Loop, "_can_collect_ahead", counted)
         cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=4, total_steps=1001, sets=sets)
         out = tmp_path / str(in_order)
         t = Trainer(cfg, out, progress=False)

@@ -425,7 +425,8 @@ def test_every_status_of_run_json_is_documented():
 
     from td3lab.runfolder.layout import STATUSES
 
-    loop = (ROOT / "src/td3lab/train/loop.py").read_text()
+    train = ROOT / "src/td3lab/train"
+    loop = "".join((train / name).read_text() for name in ("loop.py", "member.py"))
     written = set(re.findall(r'write_status\("(\w+)"', loop))
     assert written == set(STATUSES) == {"running", "finished", "interrupted", "failed", "diverged"}
     doc = (ROOT / "docs" / "run-folder.md").read_text()

@@ -1,248 +1,189 @@
-"""The training loop: collect a step, store it, update, log, evaluate, checkpoint.
+"""The training loop: act, step every member's environment, update, log, evaluate,
+checkpoint.
 
-The loop in `Trainer.run` reads top to bottom. Everything it carries between steps lives
-on the Trainer, so that a checkpoint can hold it and `resume` can put it back. Its state's
-parts are in `train.state`, resuming in `train.resume`, run.json's contents in
-`train.runinfo`.
+`Loop.run` reads top to bottom, for K ≥ 1 members (`train.member.Member`, each one run's
+record and files): a single run is a population of one. Acting is the agent's own policy
+for one run and one batched forward of all K actors for a population; the update is
+`TD3Agent.update` on the run's batch, or `PopulationAgent.update` on the K members' batches
+stacked `[K, B, ·]`; evaluation likewise. `Trainer` is a single run: a `Member` whose `run`
+is the loop over itself.
+
+A population resumes exactly: every member checkpoints at the same steps, older
+checkpoints are pruned only once all have written theirs (`save_checkpoints`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import signal
 import time
-import warnings
 from collections.abc import Callable
-from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
-from td3lab.algo import fast
 from td3lab.algo.agent import TD3Agent
+from td3lab.algo.population import PopulationAgent
 from td3lab.algo.td3 import Batch
-from td3lab.config import Config
 from td3lab.errors import Diverged, RunFailed
-from td3lab.runfolder import checkpoint as ckpt
-from td3lab.runfolder import layout
-from td3lab.runfolder.files import CsvLog, TensorBoard
-from td3lab.train import resume, runinfo
-from td3lab.train.buffer import ReplayBuffer
-from td3lab.train.divergence import check_action, check_row, check_state
-from td3lab.train.envs import (
-    EVAL_STREAM,
-    TRAIN_STREAM,
-    ActionScaler,
-    episode_env,
-    episode_seed,
-    make_env,
-)
-from td3lab.train.evaluation import EvalResult, evaluate
-from td3lab.train.exploration import Exploration
-from td3lab.train.memory import check_fits
-from td3lab.train.policies import save_policy
-from td3lab.train.runinfo import resolve_device, seed_everything
+from td3lab.train.evaluation import evaluate_population
+from td3lab.train.member import Member
+from td3lab.train.runinfo import resolve_device
 from td3lab.train.signals import Interrupted, catch_signals
-from td3lab.train.state import Counters, Episode, Parts
+
+__all__ = ["Interrupted", "Loop", "Member", "Trainer", "resolve_device"]
 
 
-class Trainer:
-    """One run: its environments, agent, buffer, exploration, counters and run folder."""
+class Loop:
+    """K ≥ 1 members trained in lockstep. `population`: the PopulationAgent that acts for
+    and updates all K at once; None for a single run, whose own agent does both."""
 
     def __init__(
-        self,
-        cfg: Config,
-        out: Path,
-        progress: bool = True,
-        precision: str | None = None,
-        compile: bool | None = None,
+        self, members: list[Member], population: PopulationAgent | None, progress: bool = True
     ) -> None:
-        """`precision` and `compile`: the arithmetic a resumed run trained with, which it
-        keeps (`open_run`); None: the config's."""
-        self.cfg = cfg
-        self.out = Path(out)
+        steps = {m.step for m in members}
+        if len(steps) != 1:
+            raise ValueError(f"a population's members must be at one step, not {sorted(steps)}")
+        if population is None and len(members) != 1:
+            raise ValueError("K > 1 members need a PopulationAgent to train them")
+        self.members = members
+        self.population = population
+        self.agent: TD3Agent | PopulationAgent = population or members[0].agent
+        self.cfg = members[0].cfg
         self.progress = progress
-        self.device = resolve_device(cfg.device)
-        self.env = make_env(cfg.env_id)
-        self.scale = ActionScaler(self.env.action_space)
-        obs_dim = self.env.observation_space.shape[0]
-        act_dim = self.env.action_space.shape[0]
-        check_fits(cfg, obs_dim, act_dim, self.device)  # before the buffer is allocated
-        fast.prepare_process(self.device)
-        seed_everything(cfg.seed)
-        self.agent = TD3Agent(cfg, obs_dim, act_dim, self.device, precision, compile)
-        self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, self.device, cfg.seed + 2)
-        self.exploration = Exploration(cfg, act_dim)
-        self.counters = Counters()
-        self.episode = Episode(obs_dim, act_dim)
-        self.resumed_from: int | None = None
-        self.extended_from: int | None = None  # the total_steps a resume extends the run from
-        self.resumed_obs: np.ndarray | None = None  # where the replayed episode must arrive
         self.stop_signal: int | None = None
-        self.started = time.perf_counter()
-        self.last_log = (self.started, 0)  # (time, updates) at the last train row
-        self.lock: IO[str] | None = None
-        self.logs: dict[str, CsvLog] = {}
-        self.tb: TensorBoard | None = None
-        self.last_checkpoint: int | None = None  # step of the latest checkpoint on disk
-        self.notes: list[str] = []  # one line each, for the user: what resume fell back from
-        # The member folders' names when this run trains in a population (run.json says
-        # so: a population resumes only with exactly the runs it trained with).
-        self.population: list[str] | None = None
-        # What resuming leaves to change in the folder: damaged and later checkpoints.
-        self._settle: resume.Pending = ([], [])
+        self.diverged: dict[int, Diverged] = {}  # the members that diverged, by index
+
+    @property
+    def lead(self) -> Member:
+        """The member whose schedule answers for all (every member has the same): one
+        that has not diverged, since a diverged member stops stepping."""
+        live = (m for i, m in enumerate(self.members) if i not in self.diverged)
+        return next(live, self.members[0])
 
     @property
     def step(self) -> int:
-        return self.counters.step
+        return self.lead.step
 
     # ---------------------------------------------------------------- the loop
     def run(self) -> None:
-        cfg, buffer, counters = self.cfg, self.buffer, self.counters
-        self.started = time.perf_counter()
+        cfg, members = self.cfg, self.members
+        started = time.perf_counter()
         bar = self._progress_bar()
         handlers: dict[int, Any] = {}
-
-        def collect() -> None:
-            if self._collect():  # an episode ended
-                bar.set_postfix_str(counters.postfix(), refresh=False)
-            bar.update(1)
-
         try:
-            self._open_logs()
-            self.write_status("running")
-            self._begin_episode()
-            self.last_log = (time.perf_counter(), self.agent.updates)
-            handlers = self._catch_signals()
-            while counters.step < cfg.total_steps:
+            for m in members:
+                m.start(started)
+            handlers = catch_signals(self)
+            while self.step < cfg.total_steps:
+                self._stop_if_diverged()
                 if self.stop_signal is not None:
-                    self.save_checkpoint()
-                    self.write_status("interrupted")
-                    raise Interrupted(self.stop_signal, counters.step)
-                if self._checkpoint_due(counters.step):
-                    self.save_checkpoint()
+                    self.save_checkpoints()
+                    for m in members:
+                        m.write_status("interrupted")
+                    raise Interrupted(self.stop_signal, self.step)
+                if self._checkpoint_due(self.step):
+                    self.save_checkpoints()
 
-                collect()
+                self._collect(bar)
 
                 # Learn: one update per environment step once past the random phase
                 # (with train_freq K > 1: K updates back to back every K steps).
-                step = counters.step
+                step = self.step
                 if step >= cfg.learning_starts and step % cfg.train_freq == 0:
-                    batches = [(step, buffer.sample(cfg.batch_size)) for _ in range(cfg.train_freq)]
+                    batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
                     # A critic-only update leaves the actor as it is, so the next step's
                     # action does not wait for it: collect that step first and run both
                     # updates back to back. The same run in another order, which switches
                     # half as often between updates and environment steps (docs/speed.md).
                     if self._can_collect_ahead():
-                        collect()
-                        batches.append((counters.step, buffer.sample(cfg.batch_size)))
+                        self._collect(bar)
+                        batches.append((self.step, self._sample()))
                     for at, batch in batches:
-                        self._learn(at, batch)
+                        self.agent.update(batch)
+                        self._each(lambda i, m, at=at: m.train_row(at))
 
-                if self._eval_due(counters.step):
+                if self._eval_due(self.step):
                     self._evaluate()
-                    bar.set_postfix_str(counters.postfix(), refresh=False)
-            self.save_checkpoint()
-            self.tb.close()  # the last flush of TensorBoard: its errors count before "finished"
-            self.write_status("finished")
-        except Diverged as e:  # NaN or inf: stopped before anything of it was written
-            raise self._diverged(e) from None
+                    self._postfix(bar)
+            self._stop_if_diverged()
+            self.save_checkpoints()
+            for m in members:  # the last flush of TensorBoard: its errors count before "finished"
+                m.close_tensorboard()
+            for m in members:
+                m.write_status("finished")
+        except Diverged as e:  # NaN or inf in a single run: stopped before any of it was written
+            if self.population is not None:
+                raise  # a population's own message (`_stop_if_diverged`)
+            raise members[0].diverged(e) from None
         except OSError as e:  # a full disk, a folder removed under the run: one line
             raise self._failed(e) from None
         finally:
             for signum, handler in handlers.items():
                 signal.signal(signum, handler)
             bar.close()
-            self._close_logs(quiet=True)
+            for m in members:
+                m.close_logs(quiet=True)
 
     def _progress_bar(self) -> tqdm:
+        cfg, k = self.cfg, len(self.members)
+        if self.population is None:
+            unit: dict[str, Any] = {"unit": "step"}
+        else:
+            unit = {"unit": "agent-step", "unit_scale": True, "desc": f"{k} agents"}
         return tqdm(
-            total=self.cfg.total_steps,
-            initial=self.counters.step,
-            unit="step",
+            total=cfg.total_steps * k,
+            initial=self.step * k,
+            **unit,
             disable=not self.progress,
             dynamic_ncols=True,
             smoothing=0.05,
         )
 
-    def _failed(self, error: OSError) -> RunFailed:
-        """run.json says why the run stopped; the error says it in one line."""
-        message = runinfo.failure(error, self.last_checkpoint)
-        with contextlib.suppress(OSError):  # the disk may still be full
-            self.write_status("failed", reason=message)
-        return RunFailed(message)
+    def _postfix(self, bar: tqdm) -> None:
+        """A single run's progress bar shows its latest returns."""
+        if self.population is None:
+            bar.set_postfix_str(self.members[0].counters.postfix(), refresh=False)
 
-    def _diverged(self, error: Diverged) -> Diverged:
-        """run.json says where the run diverged and which checkpoint is the last finite one;
-        the error says it in one line."""
-        message = runinfo.divergence(error, self.last_checkpoint)
-        self.write_status("diverged", reason=message, diverged_at=error.step)
-        return Diverged(message, error.step)
+    def _collect(self, bar: tqdm) -> None:
+        """One environment step of every member; μ(s) of all K computed at once if asked."""
+        members = self.members
+        actions: list[np.ndarray] = []
 
-    def _collect(self, policy: Callable[[], np.ndarray] | None = None) -> bool:
-        """One environment step, stored; the episode's row when it ends (then True).
-        `policy` gives μ(s) where another computes it (a population, for all its agents)."""
-        counters, episode = self.counters, self.episode
-        if policy is None:
-            policy = lambda: self.agent.policy(episode.obs)  # noqa: E731
-        # Act: uniform random actions until learning starts, then μ(s) + Gaussian noise.
-        action = self.exploration.action(counters.step, policy)
-        check_action(action, counters.step + 1)  # before the environment or buffer sees it
-        next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
-        self.buffer.add(episode.obs, action, reward, next_obs, terminated)
-        episode.obs = next_obs
-        episode.ret += float(reward)
-        episode.actions.append(action)
-        counters.step += 1
-        if terminated or truncated:
-            row = {
-                "step": counters.step,
-                "episode": counters.episode,
-                "return": episode.ret,
-                "length": len(episode.actions),
-                "exploration_sigma": self.exploration.sigma(counters.step - 1),
-                "wall_time": self.wall_time(),
-            }
-            check_row(row, counters.step)
-            self.logs["episodes"].write(row)
-            self.tb.scalars("episode", row, counters.step)
-            counters.last_return = episode.ret
-            counters.episode += 1
-            self._begin_episode()
-            return True
-        return False
+        def mu(i: int) -> np.ndarray:
+            if not actions:
+                actions.append(self._act())
+            return actions[0][i]
 
-    def _learn(self, step: int, batch: Batch) -> None:
-        """One update on `batch`, sampled at `step`; every `log_every` updates, a train row."""
-        self.agent.update(batch)
-        self._train_row(step)
+        ended: list[bool] = []
+        self._each(lambda i, m: ended.append(m.collect(lambda: mu(i))))
+        if any(ended):  # an episode ended
+            self._postfix(bar)
+        bar.update(len(members))
 
-    def _train_row(self, step: int) -> None:
-        """The train row of the update just made at `step`, when one is due."""
-        agent = self.agent
-        if agent.updates % self.cfg.log_every != 0:
-            return
-        now = time.perf_counter()
-        last_time, last_updates = self.last_log
-        row = {
-            "step": step,
-            "updates": agent.updates,
-            **agent.stats.read(self.cfg.n_critics),
-            "updates_per_s": (agent.updates - last_updates) / (now - last_time),
-            "wall_time": self.wall_time(),
-        }
-        check_row(row, step)
-        self.last_log = (now, agent.updates)
-        self.logs["train"].write(row)
-        self.tb.scalars("train", row, step)
+    def _act(self) -> list[np.ndarray] | np.ndarray:
+        """μ(s) of every member: its own agent's for a single run, else all K at once."""
+        if self.population is None:
+            (m,) = self.members
+            return [m.agent.policy(m.obs)]
+        obs = np.stack([m.obs for m in self.members])[:, None]
+        return self.population.policy(obs)[:, 0]
+
+    def _sample(self) -> Batch:
+        """A single run's batch; a population's, each member's from its own buffer and
+        generator, stacked `[K, B, ·]`."""
+        size = self.cfg.batch_size
+        if self.population is None:
+            return self.members[0].sample(size)
+        batches = [m.sample(size) for m in self.members]
+        return Batch(*(torch.stack(field) for field in zip(*batches, strict=True)))
 
     def _can_collect_ahead(self) -> bool:
         """Whether the next step may be collected before this step's update: the update
         leaves the actor as it is (not an actor update), and nothing between the two steps
         reads the critics or saves the run (an evaluation, a checkpoint, a stop)."""
-        cfg, step = self.cfg, self.counters.step
+        cfg, step = self.cfg, self.step
         return (
             cfg.train_freq == 1
             and not self.agent.actor_update_due()
@@ -255,189 +196,97 @@ class Trainer:
     def _checkpoint_due(self, step: int) -> bool:
         """Whether a checkpoint follows step `step`'s update (not the one resumed from)."""
         every = self.cfg.checkpoint_every
-        return bool(every) and step % every == 0 and step > (self.resumed_from or 0)
+        return bool(every) and step % every == 0 and step > (self.lead.resumed_from or 0)
 
     def _eval_due(self, step: int) -> bool:
         """Whether an evaluation follows step `step`'s update."""
         cfg = self.cfg
         return cfg.eval_episodes > 0 and (step % cfg.eval_every == 0 or step == cfg.total_steps)
 
-    def _begin_episode(self) -> None:
-        """Reset with the episode's own seed; on resume, replay its actions so far."""
-        episode = self.episode
-        self.env.close()
-        seed = episode_seed(self.cfg.seed, TRAIN_STREAM, self.counters.episode)
-        self.env, episode.obs = episode_env(self.cfg.env_id, seed)
-        checkpoint_obs, self.resumed_obs = self.resumed_obs, None
-        if checkpoint_obs is None or not episode.actions:
-            episode.ret, episode.actions = 0.0, []
-            return
-        for action in episode.actions:
-            episode.obs, *_ = self.env.step(self.scale(action))
-        if not np.array_equal(episode.obs, checkpoint_obs):
-            warnings.warn(
-                f"{self.cfg.env_id} did not replay to the checkpoint's state: "
-                "the resumed run is valid but will not match an uninterrupted one bit for bit",
-                stacklevel=1,
-            )
-            episode.obs = checkpoint_obs
-
-    def eval_seeds(self) -> list[int]:
-        """The episode seeds of the next evaluation."""
-        cfg = self.cfg
-        first = self.counters.evaluations * cfg.eval_episodes
-        return [episode_seed(cfg.seed, EVAL_STREAM, first + j) for j in range(cfg.eval_episodes)]
-
     def _evaluate(self) -> None:
-        self.check_networks()
-        self._record_eval(evaluate(self.agent, self.cfg.env_id, self.eval_seeds(), self.cfg.gamma))
+        """Every member's evaluation: the K × E episodes of a population stepped together,
+        unless one has diverged (its actor must not step environments: the others one by
+        one)."""
+        members, population = self.members, self.population
+        if population is not None:
+            for i in range(len(members)):
+                population.write_member(i)  # checked, and saved as the best policy, from its agent
+        self._each(lambda i, m: m.check_networks())
+        if population is None or self.diverged:
+            results = [
+                m.evaluate() if i not in self.diverged else None for i, m in enumerate(members)
+            ]
+        else:
+            results = evaluate_population(
+                population,
+                self.cfg.env_id,
+                [m.eval_seeds() for m in members],
+                [m.cfg.gamma for m in members],
+            )
+        self._each(lambda i, m: m.record_eval(results[i]))
 
-    def _record_eval(self, result: EvalResult) -> None:
-        """The evaluation's row, the best policy when it is the best so far, run.json."""
-        cfg, counters = self.cfg, self.counters
-        counters.evaluations += 1
-        row = {"step": counters.step, **result.row(), "wall_time": self.wall_time()}
-        check_row(row, counters.step)
-        self.logs["evals"].write(row)
-        self.tb.scalars("eval", row, counters.step)
-        counters.last_eval = row["return_mean"]
-        if counters.best_eval is None or row["return_mean"] > counters.best_eval[0]:
-            counters.best_eval = (row["return_mean"], counters.step)
-            info = {"step": counters.step, "return_mean": row["return_mean"]}
-            save_policy(self.out / layout.BEST, self.agent, cfg, info)
-        self.write_status("running")
+    def save_checkpoints(self) -> None:
+        """Every member's checkpoint at this step; then, and only then, the pruning. A
+        checkpoint refused (not finite) stops the population here."""
+        self._each(self._save)
+        self._each(lambda i, m: m.prune())
+        self._stop_if_diverged()
 
-    def check_networks(self) -> None:
-        """The agent's networks are finite: before an evaluation steps environments with
-        the actor, and saves it as the best policy."""
-        networks = {name: net.state_dict() for name, net in self.agent.networks().items()}
-        check_state(networks, self.counters.step, "the networks")
+    def _save(self, i: int, m: Member) -> None:
+        if self.population is not None:
+            self.population.write_member(i)
+        m.save_checkpoint(prune=False)
 
-    def _catch_signals(self) -> dict[int, Any]:
-        return catch_signals(self)
+    def _each(self, do: Callable[[int, Member], None]) -> None:
+        """`do(i, member)` for every member that has not diverged. In a population, one
+        that diverges now is set aside, nothing more of it written, and the others go on to
+        the end of the loop's iteration, where they can be checkpointed
+        (`_stop_if_diverged`); a single run stops there."""
+        for i, m in enumerate(self.members):
+            if i in self.diverged:
+                continue
+            try:
+                do(i, m)
+            except Diverged as e:
+                if self.population is None:
+                    raise
+                self.diverged[i] = e
 
-    # ---------------------------------------------------------------- run folder
-    def _open_logs(self) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
-        if self.lock is None:
-            self.lock = layout.lock_run(self.out)
-        if self.resumed_from is None:
-            layout.write_config(self.out, self.cfg.to_dict())
-        self.logs = {
-            name: CsvLog(layout.log_path(self.out, name), header)
-            for name, header in layout.LOGS.items()
-        }
-        self.tb = TensorBoard(self.out / layout.TENSORBOARD, purge_step=self.resumed_from)
+    def _stop_if_diverged(self) -> None:
+        """A member that diverged stops the population, whose one computation it shares:
+        its run.json says diverged, and every other member is checkpointed here and
+        interrupted, to resume alone (the population it trained in is gone)."""
+        if not self.diverged:
+            return
 
-    def _close_logs(self, quiet: bool = False) -> None:
-        """Close what is open (again is a no-op); `quiet` after a failure already reported."""
-        for log in self.logs.values():
-            log.close()
-        if self.tb is not None:
-            self.tb.close(quiet=quiet)
-        if self.lock is not None:
-            self.lock.close()
-            self.lock = None
+        def save(i: int, m: Member) -> None:
+            if m.last_checkpoint != m.step:
+                self._save(i, m)
+            m.prune()
 
-    def wall_time(self) -> float:
-        return self.counters.wall_time + time.perf_counter() - self.started
+        self._each(save)  # a member whose checkpoint is refused joins the diverged
+        self._each(lambda i, m: m.write_status("interrupted"))
+        errors = [self.members[i].diverged(e) for i, e in sorted(self.diverged.items())]
+        first = sorted(self.diverged)[0]
+        message = f"{self.members[first].out.name}: {errors[0]}"
+        if len(errors) > 1:
+            others = [self.members[i].out.name for i in sorted(self.diverged)[1:]]
+            message += f"; {', '.join(others)} diverged too"
+        rest = len(self.members) - len(self.diverged)
+        if rest:
+            message += (
+                f"; the other {rest} member(s) are checkpointed at step {self.step:,}: "
+                "resume each alone with td3lab train --resume RUN"
+            )
+        raise Diverged(message, errors[0].step)
 
-    def write_status(
-        self, status: str, reason: str | None = None, diverged_at: int | None = None
-    ) -> None:
-        runinfo.write_status(
-            self.out,
-            status,
-            cfg=self.cfg,
-            device=self.device,
-            agent=self.agent,
-            counters=self.counters,
-            wall=self.wall_time(),
-            resumed_from=self.resumed_from,
-            population=self.population,
-            reason=reason,
-            diverged_at=diverged_at,
-        )
+    def _failed(self, error: OSError) -> RunFailed:
+        failures = [m.failed(error) for m in self.members]
+        return failures[0]
 
-    # ---------------------------------------------------------------- checkpoints
-    def _parts(self) -> Parts:
-        return Parts(self.counters, self.episode, self.agent, self.buffer, self.exploration)
 
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue as if never stopped, part by part."""
-        wall = self.wall_time()
-        return self._parts().state_dict(wall, {name: log.rows for name, log in self.logs.items()})
+class Trainer(Member):
+    """A single run: a `Member` that trains itself, as a population of one."""
 
-    def load_state_dict(self, state: Any) -> None:
-        """Every part checks its own state, against what the loop's schedule says its
-        counters are at the checkpoint's step (`expected_counts`); only then is any loaded."""
-        space = self.env.observation_space
-        episode_start = functools.partial(resume.episode_start, self.out)
-        parts = self._parts()
-        parts.check_state_dict(state, self.cfg, (space.low, space.high), episode_start)
-        self.resumed_obs = parts.load_state_dict(state)
-
-    def save_checkpoint(self, prune: bool = True) -> Path:
-        """Everything needed to continue as if never stopped, in one atomic file. A
-        population prunes only once every member has written its own (`prune=False`)."""
-        folder = layout.checkpoint_dir(self.out)
-        folder.mkdir(exist_ok=True)
-        path = folder / layout.checkpoint_name(self.counters.step)
-        state = self.state_dict()
-        check_state(state, self.counters.step, "the checkpoint")  # the last one stays finite
-        ckpt.write_state(path, ckpt.FORMAT, self.cfg, state)
-        self.last_checkpoint = self.counters.step
-        if prune:
-            self._prune()
-        return path
-
-    def _prune(self) -> None:
-        for old in layout.list_checkpoints(self.out)[: -self.cfg.keep_checkpoints]:
-            old.unlink(missing_ok=True)
-
-    def complete(self) -> None:
-        """Finish a run whose final checkpoint exists: a kill between that checkpoint and
-        run.json leaves it "running" with a surplus checkpoint until this is done."""
-        self.started = time.perf_counter()
-        self._prune()
-        # A run.json that says finished holds the real run's figures (rates, compile time).
-        status = layout.read_status(self.out)
-        if not status.finished(self.cfg.total_steps) or status.steps_done != self.counters.step:
-            self.write_status("finished")
-        self._close_logs()
-
-    @classmethod
-    def resume(
-        cls,
-        run: Path,
-        progress: bool = True,
-        env_id: str | None = None,
-        total_steps: int | None = None,
-    ) -> Trainer:
-        """A Trainer that carries on a run folder from its latest intact checkpoint
-        (`resume.open_run`, then `settle`)."""
-        trainer = cls.open_run(run, progress, env_id, total_steps=total_steps)
-        trainer.settle()
-        return trainer
-
-    @classmethod
-    def open_run(
-        cls,
-        run: Path,
-        progress: bool = True,
-        env_id: str | None = None,
-        until: int | None = None,
-        total_steps: int | None = None,
-    ) -> Trainer:
-        """`resume`'s checks and loading, with no file of the run changed yet
-        (`resume.open_run`): `settle` makes the changes."""
-        trainer, pending = resume.open_run(cls, run, progress, env_id, until, total_steps)
-        trainer._settle = pending
-        return trainer
-
-    def settle(self) -> None:
-        """The changes of the run folder that `open_run` checked and left to do."""
-        extend_to = self.cfg.total_steps if self.extended_from is not None else None
-        rows = self.counters.csv_rows
-        resume.settle(self.out, rows, self._settle, self.step, extend_to, self.notes)
-        self._settle = ([], [])
+    def run(self) -> None:
+        Loop([self], None, self.progress).run()

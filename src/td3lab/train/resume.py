@@ -23,21 +23,21 @@ from td3lab.train.envs import env_id_from_file
 from td3lab.train.runinfo import resolve_device
 
 if TYPE_CHECKING:
-    from td3lab.train.loop import Trainer
+    from td3lab.train.member import Member
 
 # What resuming leaves to change in the folder: damaged checkpoints (and why), later ones.
 Pending = tuple[list[tuple[Path, str]], list[Path]]
 
 
 def open_run(
-    make: Callable[..., Trainer],
+    make: Callable[..., Member],
     run: Path,
     progress: bool = True,
     env_id: str | None = None,
     until: int | None = None,
     total_steps: int | None = None,
-) -> tuple[Trainer, Pending]:
-    """The Trainer (`make`: its class) of a run folder at its latest intact checkpoint,
+) -> tuple[Member, Pending]:
+    """The Member (`make`: its class) of a run folder at its latest intact checkpoint,
     checked and loaded with no file of the run changed yet, and what `settle` is to change.
     `env_id` is the id the user gave on the command line (see `env_id_from_file`).
     `until`: resume from the latest checkpoint at or before this step (a population's
@@ -179,7 +179,7 @@ def check_extension(cfg: Config, total_steps: int, done: int, run: Path) -> None
     `done` to `total_steps` instead, where that would not give the run trained to
     `total_steps` from the start: a shorter run (it may have trained past its new end),
     or a longer one after its final evaluation at a step that is no multiple of
-    `eval_every` (`_eval_due`), which that run would not have. Nothing else of a run
+    `eval_every` (`Loop._eval_due`), which that run would not have. Nothing else of a run
     depends on its total_steps (exploration decays over `noise_decay_steps`)."""
     old = cfg.total_steps
     if total_steps < old:
