@@ -46,7 +46,7 @@ from memory import TreeRss  # noqa: E402
 from td3lab.config import resolve  # noqa: E402
 from td3lab.runfolder import layout  # noqa: E402
 from td3lab.runfolder.files import atomic_write_text  # noqa: E402
-from td3lab.sweep.plan import child_env  # noqa: E402
+from td3lab.sweep.process import child_env  # noqa: E402
 
 RESULTS = HERE / "results"
 LEARNED = -400.0

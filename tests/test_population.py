@@ -217,7 +217,7 @@ def start_population(root):
     import sys
 
     from td3lab.runfolder import layout
-    from td3lab.sweep.plan import child_env
+    from td3lab.sweep.process import child_env
 
     folders = [root / n for n in MEMBER_NAMES]
     for folder, seed in zip(folders, range(3), strict=True):

@@ -15,7 +15,6 @@ from td3lab.errors import UsageError
 from td3lab.runfolder import layout
 from td3lab.runfolder.paths import check_output_folder
 from td3lab.sweep.options import CompareOptions
-from td3lab.sweep.process import child_env  # noqa: F401 - bench/population.py imports it here
 
 
 @dataclass
