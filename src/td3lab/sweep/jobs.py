@@ -105,8 +105,8 @@ def _fits(cfg: Any, size: int, cap: int | None, local: bool) -> int:
     refusing what does not fit there)."""
     if not local:
         return cap or size
-    from td3lab.train.loop import resolve_device
     from td3lab.train.memory import check_fits, max_population
+    from td3lab.train.runinfo import resolve_device
 
     obs_dim, act_dim = schedule.env_dims(cfg.env_id)
     device = resolve_device(cfg.device)

@@ -91,8 +91,8 @@ def auto_workers(jobs: list[list[Planned]], cores: int, threads: int | None) -> 
     import torch
 
     from td3lab.config import from_dict
-    from td3lab.train.loop import resolve_device
     from td3lab.train.memory import PROCESS, available_host, need
+    from td3lab.train.runinfo import resolve_device
 
     cpu = torch.device("cpu")
     largest = 0

@@ -29,10 +29,9 @@ from td3lab.algo.td3 import Batch
 from td3lab.errors import Diverged, RunFailed
 from td3lab.train.evaluation import evaluate_population
 from td3lab.train.member import Member
-from td3lab.train.runinfo import resolve_device
 from td3lab.train.signals import Interrupted, catch_signals
 
-__all__ = ["Interrupted", "Loop", "Member", "Trainer", "resolve_device"]
+__all__ = ["Interrupted", "Loop", "Member", "Trainer"]
 
 
 class Loop:

@@ -27,6 +27,7 @@ from td3lab.train.envs import env_id_from_file, make_env
 from td3lab.train.loop import Loop
 from td3lab.train.member import Member
 from td3lab.train.memory import check_fits
+from td3lab.train.runinfo import resolve_device
 
 
 class Population(Loop):
@@ -154,6 +155,4 @@ def check_population_fits(configs: list[Config]) -> None:
     finally:
         with contextlib.suppress(Exception):
             env.close()
-    from td3lab.train.loop import resolve_device
-
     check_fits(cfg, obs_dim, act_dim, resolve_device(cfg.device), agents=len(configs))
