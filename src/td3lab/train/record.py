@@ -70,8 +70,41 @@ def record_video(
     place, so a failure never leaves a partial video or sidecar behind.
     """
     out = Path(out)
-    suffix = out.suffix.lower()
-    if suffix not in FORMATS:
+    _check_request(out, episodes, fps, max_frames)
+    _render_headless()
+    rows, sink = _film(agent, env_id, out, episodes, seed, fps, max_frames)
+    result = RecordResult(
+        path=out,
+        sidecar=out.with_name(out.name + ".json"),
+        returns=[r["return"] for r in rows],
+        lengths=[r["length"] for r in rows],
+        seeds=[r["seed"] for r in rows],
+        frames=sink.frames,
+        fps=sink.fps,
+    )
+    sidecar = {
+        "env_id": env_id,
+        "seed": seed,
+        "seed_stream": RECORD_STREAM,
+        "episodes_requested": episodes,
+        "format": out.suffix.lower()[1:],
+        "fps": sink.fps,
+        "frames": sink.frames,
+        "frame_stride": sink.stride,
+        "width": sink.size[0],
+        "height": sink.size[1],
+        "max_frames": max_frames,
+        "episodes": rows,
+    }
+    with _replace_when_done(result.sidecar) as tmp:
+        tmp.write_text(json.dumps(sidecar, indent=2) + "\n")
+        fsync_path(tmp)
+    return result
+
+
+def _check_request(out: Path, episodes: int, fps: int | None, max_frames: int | None) -> None:
+    """Refuse, before any environment is made, what `record_video` cannot do."""
+    if out.suffix.lower() not in FORMATS:
         raise UsageError(
             f"cannot record to '{out}': the file name must end in .mp4 or .gif "
             f"(got '{out.suffix or 'no extension'}')"
@@ -85,12 +118,27 @@ def record_video(
     if max_frames is not None and max_frames < 1:
         raise UsageError(f"max_frames must be at least 1 (got {max_frames})")
 
-    # Headless machines: SDL must not look for a display or a sound card when Gymnasium's
-    # renderers call pygame.init(); rgb_array rendering needs neither. A user's own setting wins.
+
+def _render_headless() -> None:
+    """Headless machines: SDL must not look for a display or a sound card when Gymnasium's
+    renderers call pygame.init(); rgb_array rendering needs neither. A user's own setting
+    wins."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
+
+def _film(
+    agent: TD3Agent,
+    env_id: str,
+    out: Path,
+    episodes: int,
+    seed: int,
+    fps: int | None,
+    max_frames: int | None,
+) -> tuple[list[dict], _Sink]:
+    """Film the episodes into `out` (renamed into place only once whole): each episode's
+    row, and the closed sink, which knows the file's frames, rate and size."""
     env = make_env(env_id, render_mode="rgb_array")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -100,7 +148,9 @@ def record_video(
         rows: list[dict] = []
         with _replace_when_done(out) as tmp:
             sink: _Sink = (
-                _Mp4Sink(tmp, source_fps) if suffix == ".mp4" else _GifSink(tmp, source_fps)
+                _Mp4Sink(tmp, source_fps)
+                if out.suffix.lower() == ".mp4"
+                else _GifSink(tmp, source_fps)
             )
             try:
                 for i in range(episodes):
@@ -114,33 +164,7 @@ def record_video(
             except BaseException:
                 sink.abort()
                 raise
-        result = RecordResult(
-            path=out,
-            sidecar=out.with_name(out.name + ".json"),
-            returns=[r["return"] for r in rows],
-            lengths=[r["length"] for r in rows],
-            seeds=[r["seed"] for r in rows],
-            frames=sink.frames,
-            fps=sink.fps,
-        )
-        sidecar = {
-            "env_id": env_id,
-            "seed": seed,
-            "seed_stream": RECORD_STREAM,
-            "episodes_requested": episodes,
-            "format": suffix[1:],
-            "fps": sink.fps,
-            "frames": sink.frames,
-            "frame_stride": sink.stride,
-            "width": sink.size[0],
-            "height": sink.size[1],
-            "max_frames": max_frames,
-            "episodes": rows,
-        }
-        with _replace_when_done(result.sidecar) as tmp:
-            tmp.write_text(json.dumps(sidecar, indent=2) + "\n")
-            fsync_path(tmp)
-        return result
+        return rows, sink
     finally:
         env.close()
 
