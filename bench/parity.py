@@ -79,7 +79,7 @@ def summary(values: list[float]) -> dict[str, float]:
     }
 
 
-def main() -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="2 seeds, 3,000 steps: a smoke run")
     p.add_argument("--seeds", type=int, default=5)
@@ -87,19 +87,27 @@ def main() -> int:
     p.add_argument("--compile", default="true", choices=("true", "false"))
     p.add_argument("--jobs", type=int, default=2, help="runs at a time")
     p.add_argument("--out", type=Path, default=None, help="result file stem")
-    a = p.parse_args()
-    seeds, steps = (2, 3_000) if a.quick else (a.seeds, a.steps)
-    compile_ = a.compile == "true"
+    return p
+
+
+Running = list[tuple[subprocess.Popen, int, str, Path]]
+Done = dict[tuple[int, str], tuple[float, list[float]]]
+
+
+def run_all(
+    seeds: int, steps: int, compile_: bool, jobs_at_once: int
+) -> tuple[dict[str, list[float]], dict[str, list[list[float]]]]:
+    """Every (seed, precision) run, `jobs_at_once` at a time: each precision's final
+    returns and evaluation curves, in seed order."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    started = time.perf_counter()
     finals: dict[str, list[float]] = {"fp32": [], "bf16": []}
     curves: dict[str, list[list[float]]] = {"fp32": [], "bf16": []}
     with tempfile.TemporaryDirectory(prefix="td3lab-parity-") as tmp:
         jobs = [(s, prec) for s in range(seeds) for prec in ("fp32", "bf16")]
-        running: list[tuple[subprocess.Popen, int, str, Path]] = []
-        done: dict[tuple[int, str], tuple[float, list[float]]] = {}
+        running: Running = []
+        done: Done = {}
         while jobs or running:
-            while jobs and len(running) < a.jobs:
+            while jobs and len(running) < jobs_at_once:
                 seed, prec = jobs.pop(0)
                 out = Path(tmp) / f"{prec}-s{seed}"
                 cmd = run_args(seed, prec, compile_, steps, out)
@@ -107,20 +115,64 @@ def main() -> int:
                     (subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE), seed, prec, out)
                 )
             time.sleep(1.0)
-            for item in list(running):
-                proc, seed, prec, out = item
-                if proc.poll() is None:
-                    continue
-                running.remove(item)
-                err = proc.stderr.read().decode() if proc.stderr else ""
-                if proc.returncode != 0:
-                    print(err, file=sys.stderr)
-                    raise SystemExit(f"parity: {prec} seed {seed} failed")
-                done[(seed, prec)] = final_return(out)
-                print(f"parity: {prec} seed {seed}: final {done[(seed, prec)][0]:.1f}", flush=True)
+            reap(running, done)
         for (_seed, prec), (final, curve) in sorted(done.items()):
             finals[prec].append(final)
             curves[prec].append(curve)
+    return finals, curves
+
+
+def reap(running: Running, done: Done) -> None:
+    """Move the finished runs from `running` to `done`; exit on the first that failed."""
+    for item in list(running):
+        proc, seed, prec, out = item
+        if proc.poll() is None:
+            continue
+        running.remove(item)
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        if proc.returncode != 0:
+            print(err, file=sys.stderr)
+            raise SystemExit(f"parity: {prec} seed {seed} failed")
+        done[(seed, prec)] = final_return(out)
+        print(f"parity: {prec} seed {seed}: final {done[(seed, prec)][0]:.1f}", flush=True)
+
+
+def markdown(result: dict, verdict: str) -> list[str]:
+    """The result as the .md file's lines (also printed)."""
+    finals, tolerance = result["final_return"], result["tolerance"]
+    md = [
+        f"# bf16 parity, {result['date']} on {result['host']}",
+        "",
+        f"TD3 (td3 preset, 400-300, batch 256) on Pendulum-v1, {result['total_steps']} steps "
+        f"(1,000 random), {result['seeds']} seeds, compile={str(result['compile']).lower()}; "
+        "final evaluation return (10 deterministic episodes).",
+        "",
+        "| precision | mean | std | min | max | per seed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for prec in ("fp32", "bf16"):
+        s = result[prec]
+        per_seed = ", ".join(f"{v:.0f}" for v in finals[prec])
+        md.append(
+            f"| {prec} | {s['mean']:.1f} | {s['std']:.1f} | {s['min']:.1f} | {s['max']:.1f} "
+            f"| {per_seed} |"
+        )
+    md += [
+        "",
+        f"Difference of means (bf16 − fp32): {result['difference_of_means']:.1f}; "
+        f"tolerance (larger std): {tolerance:.1f}. Criterion: {result['criterion']}. "
+        f"**{verdict}**.",
+        "",
+    ]
+    return md
+
+
+def main() -> int:
+    a = parser().parse_args()
+    seeds, steps = (2, 3_000) if a.quick else (a.seeds, a.steps)
+    compile_ = a.compile == "true"
+    started = time.perf_counter()
+    finals, curves = run_all(seeds, steps, compile_, a.jobs)
     fp32, bf16 = summary(finals["fp32"]), summary(finals["bf16"])
     tolerance = max(fp32["std"], bf16["std"])
     passed = bf16["mean"] >= fp32["mean"] - tolerance and min(finals["bf16"]) > LEARNED
@@ -152,29 +204,7 @@ def main() -> int:
         a.out or RESULTS / f"parity-{result['date']}-{result['host']}{'-quick' if a.quick else ''}"
     )
     Path(f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
-    md = [
-        f"# bf16 parity, {result['date']} on {result['host']}",
-        "",
-        f"TD3 (td3 preset, 400-300, batch 256) on Pendulum-v1, {steps} steps "
-        f"(1,000 random), {seeds} seeds, compile={str(compile_).lower()}; final evaluation "
-        "return (10 deterministic episodes).",
-        "",
-        "| precision | mean | std | min | max | per seed |",
-        "|---|---|---|---|---|---|",
-    ]
-    for prec, s in (("fp32", fp32), ("bf16", bf16)):
-        per_seed = ", ".join(f"{v:.0f}" for v in finals[prec])
-        md.append(
-            f"| {prec} | {s['mean']:.1f} | {s['std']:.1f} | {s['min']:.1f} | {s['max']:.1f} "
-            f"| {per_seed} |"
-        )
-    md += [
-        "",
-        f"Difference of means (bf16 − fp32): {result['difference_of_means']:.1f}; "
-        f"tolerance (larger std): {tolerance:.1f}. Criterion: {result['criterion']}. "
-        f"**{verdict}**.",
-        "",
-    ]
+    md = markdown(result, verdict)
     Path(f"{stem}.md").write_text("\n".join(md))
     print("\n".join(md))
     return 0
