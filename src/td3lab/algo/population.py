@@ -17,7 +17,6 @@ whenever its run saves a file (checkpoint, policy), in exactly a single agent's 
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -25,9 +24,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from td3lab.algo import fast, td3
+from td3lab.algo import build, fast
 from td3lab.algo.agent import NETWORKS, TD3Agent
-from td3lab.algo.networks import Actor, Critics, policy_layers
 from td3lab.algo.td3 import Batch
 from td3lab.config import Config, population_key
 from td3lab.text import warn_once
@@ -84,76 +82,58 @@ class PopulationAgent:
     """K agents of one shape as one stacked computation (see the module's docstring)."""
 
     def __init__(self, agents: Sequence[TD3Agent]) -> None:
-        if len(agents) < 2:
-            raise ValueError("a population has two agents or more (one trains as a TD3Agent)")
-        configs = [a.cfg for a in agents]
-        if not can_share(configs):
-            raise ValueError("these agents' configs differ in more than per-agent scalars")
-        if len({a.updates for a in agents}) != 1:
-            raise ValueError("a population's agents must have made the same number of updates")
+        _check_agents(agents)
         self.agents = list(agents)
         first = self.agents[0]
         self.cfg = cfg = first.cfg
-        self.k = k = len(agents)
-        self.device = first.device
-        self.precision = first.precision
-        self.act_dim = first.act_dim
+        self.k = len(agents)
+        self.device, self.precision, self.act_dim = first.device, first.precision, first.act_dim
         obs_dim = first.actor.net.weights[0].shape[1]
-        spec = cfg.network
         # The stacked weights are the agents' own (`read_member` below): their random
         # initialisation must not move the process's generator, which checkpoints hold.
         with torch.random.fork_rng(devices=[]):
-            self.actor = Actor(obs_dim, first.act_dim, spec, agents=k).to(self.device)
-            self.critics = Critics(cfg.n_critics, obs_dim, first.act_dim, spec, agents=k)
-            self.critics.to(self.device)
-        self.actor_target = copy.deepcopy(self.actor)
-        self.critics_target = copy.deepcopy(self.critics)
-        for net in (self.actor_target, self.critics_target):
-            net.requires_grad_(False)
-        for net in self.networks().values():
-            net.eval()  # as for one agent: the update asks for batch statistics explicitly
-        self.nets = td3.Networks(self.actor, self.critics, self.actor_target, self.critics_target)
-
-        def per_member(net: nn.Module, values: list[float]) -> list[torch.Tensor]:
-            v = torch.tensor(values, dtype=torch.float32, device=self.device)
-            return [v[_member_agents(net, p)] for p in net.parameters()]
-
-        self.actor_adam = Moments(
-            list(self.actor.parameters()),
-            per_member(self.actor, [c.actor_lr for c in configs]),
-            first.actor_optimizer,
+            self.nets = build.networks(cfg, obs_dim, self.act_dim, self.device, agents=self.k)
+        self.actor, self.critics, self.actor_target, self.critics_target = self.nets
+        configs = [a.cfg for a in self.agents]
+        self.actor_adam = self._moments(
+            self.actor, [c.actor_lr for c in configs], first.actor_optimizer
         )
-        self.critic_adam = Moments(
-            list(self.critics.parameters()),
-            per_member(self.critics, [c.critic_lr for c in configs]),
-            first.critic_optimizer,
+        self.critic_adam = self._moments(
+            self.critics, [c.critic_lr for c in configs], first.critic_optimizer
         )
         taus = [c.tau for c in configs]
-        self.taus = (per_member(self.actor, taus), per_member(self.critics, taus))
-
-        def column(values: list[float], dims: int) -> torch.Tensor:
-            return torch.tensor(values, dtype=torch.float32, device=self.device).view(
-                k, *[1] * dims
-            )
-
+        self.taus = (self._per_member(self.actor, taus), self._per_member(self.critics, taus))
         self.scalars = Scalars(
-            column([c.gamma for c in configs], 1),
-            column([c.target_policy_noise for c in configs], 2),
-            column([c.target_noise_clip for c in configs], 2),
+            self._column([c.gamma for c in configs], 1),
+            self._column([c.target_policy_noise for c in configs], 2),
+            self._column([c.target_noise_clip for c in configs], 2),
         )
         self.smoothing = any(c.target_policy_noise > 0 for c in configs)
         self.updates = first.updates
-        self.sums = torch.zeros((k, 4), dtype=torch.float64, device=self.device)
+        self.sums = torch.zeros((self.k, 4), dtype=torch.float64, device=self.device)
         for i, agent in enumerate(self.agents):
             self.read_member(i)
             self.sums[i] = agent.stats.sums
             agent.stats.sums = self.sums[i]  # the agent's statistics are its row of these
-        self._layers = policy_layers(self.actor)
-        self._act = fast.acting(self._layers, spec, self.device)
-        self._compiled: fast.Compiled | None = None
-        if cfg.compile and first.compiled:
-            self._compiled = fast.Compiled(self.device)
+        self._act = build.acting(self.actor, cfg.network, self.device)
+        # Compiled where its agents are (they have found the compiler: `build.compiled`).
+        self._compiled = fast.Compiled(self.device) if cfg.compile and first.compiled else None
         self._share_engine()
+
+    def _moments(self, net: nn.Module, lrs: list[float], like: torch.optim.Adam) -> Moments:
+        return Moments(list(net.parameters()), self._per_member(net, lrs), like)
+
+    def _per_member(self, net: nn.Module, values: list[float]) -> list[torch.Tensor]:
+        """Per-agent `values`, one tensor per parameter of `net` that puts each agent's
+        value on that agent's members."""
+        v = torch.tensor(values, dtype=torch.float32, device=self.device)
+        return [v[_member_agents(net, p)] for p in net.parameters()]
+
+    def _column(self, values: list[float], dims: int) -> torch.Tensor:
+        """Per-agent `values` as `[K, 1, ...]` with `dims` ones, to broadcast over rows."""
+        return torch.tensor(values, dtype=torch.float32, device=self.device).view(
+            self.k, *[1] * dims
+        )
 
     def networks(self) -> dict[str, nn.Module]:
         return {name: getattr(self, name) for name in NETWORKS}
@@ -272,6 +252,16 @@ class PopulationAgent:
                 _move(_agent_slice(net, moments.exp_avgs[j], i), state.exp_avgs[j], to_agent)
                 _move(_agent_slice(net, moments.exp_avg_sqs[j], i), state.exp_avg_sqs[j], to_agent)
                 _move(moments.steps[j], state.steps[j], to_agent)
+
+
+def _check_agents(agents: Sequence[TD3Agent]) -> None:
+    """That `agents` can train as one population."""
+    if len(agents) < 2:
+        raise ValueError("a population has two agents or more (one trains as a TD3Agent)")
+    if not can_share([a.cfg for a in agents]):
+        raise ValueError("these agents' configs differ in more than per-agent scalars")
+    if len({a.updates for a in agents}) != 1:
+        raise ValueError("a population's agents must have made the same number of updates")
 
 
 def _member_agents(net: nn.Module, p: torch.Tensor) -> torch.Tensor:
