@@ -103,6 +103,24 @@ class ReplayBuffer:
             isinstance(state, dict) and set(state) == {*FIELDS, "pos", "generator"},
             "replay buffer state is not td3lab's",
         )
+        n = self._check_tensors(state)
+        need(
+            bool((state["actions"].abs() <= 1).all()),
+            "buffer.actions holds actions outside [-1, 1]",
+        )
+        if bounds is not None:
+            _check_observations(state, bounds)
+        terminated = state["terminated"]
+        need(
+            bool(((terminated == 0) | (terminated == 1)).all()),
+            "buffer.terminated is not 0 or 1",
+        )
+        self._check_position(state["pos"], n, size, pos)
+        check_generator(state["generator"], self.generator, "the buffer's generator")
+
+    def _check_tensors(self, state: dict[str, Any]) -> int:
+        """Every field a finite tensor of this buffer's shape and dtype, with as many rows
+        as `obs`, at most the capacity; returns that number of rows."""
         first = state["obs"]
         need(
             isinstance(first, torch.Tensor) and first.dim() >= 1,
@@ -124,34 +142,11 @@ class ReplayBuffer:
                 bool(torch.isfinite(t).all()),
                 f"buffer.{name} holds NaN or infinite values",
             )
-        actions = state["actions"]
-        need(
-            bool((actions.abs() <= 1).all()),
-            "buffer.actions holds actions outside [-1, 1]",
-        )
-        if bounds is not None:
-            # A finite but absurd value (1e38) would overflow the first layer into inf and
-            # NaN: an observation is what the environment's space allows, where it says,
-            # with a margin of the space's own width, since environments do not always keep
-            # to their declared bounds (BipedalWalker does not clip its joint speeds).
-            low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
-            with np.errstate(invalid="ignore", over="ignore"):
-                width = np.maximum(high - low, 1.0)
-            low, high = (
-                torch.as_tensor(x, dtype=torch.float32) for x in (low - width, high + width)
-            )
-            for name in ("obs", "next_obs"):
-                t = state[name]
-                need(
-                    bool(((t >= low) & (t <= high)).all()),
-                    f"buffer.{name} holds values far outside the observation space",
-                )
-        terminated = state["terminated"]
-        need(
-            bool(((terminated == 0) | (terminated == 1)).all()),
-            "buffer.terminated is not 0 or 1",
-        )
-        at = state["pos"]
+        return n
+
+    def _check_position(self, at: Any, n: int, size: int | None, pos: int | None) -> None:
+        """The write position `at` one the fill of `n` rows allows and, given `size` and
+        `pos`, the loop's."""
         need(
             is_count(at, 0, self.capacity - 1) and (n == self.capacity or at == n),
             f"buffer position {at!r} is impossible with {n} rows",
@@ -164,7 +159,6 @@ class ReplayBuffer:
             pos is None or at == pos,
             f"buffer position {at} should be {pos} at this step",
         )
-        check_generator(state["generator"], self.generator, "the buffer's generator")
 
     def load_state_dict(self, state: dict[str, Any], check: bool = True) -> None:
         """Load `state`, checked first (`check_state_dict`) unless the caller has."""
@@ -175,3 +169,21 @@ class ReplayBuffer:
             getattr(self, name)[:n] = state[name].to(self.device)
         self.size, self.pos = n, pos
         self.generator.set_state(generator)
+
+
+def _check_observations(state: dict[str, Any], bounds: tuple[np.ndarray, np.ndarray]) -> None:
+    """Observations within the space's `bounds` (low, high), with a margin of the space's
+    own width. A finite but absurd value (1e38) would overflow the first layer into inf and
+    NaN: an observation is what the environment's space allows, where it says, with a
+    margin since environments do not always keep to their declared bounds (BipedalWalker
+    does not clip its joint speeds)."""
+    low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+    with np.errstate(invalid="ignore", over="ignore"):
+        width = np.maximum(high - low, 1.0)
+    low, high = (torch.as_tensor(x, dtype=torch.float32) for x in (low - width, high + width))
+    for name in ("obs", "next_obs"):
+        t = state[name]
+        need(
+            bool(((t >= low) & (t <= high)).all()),
+            f"buffer.{name} holds values far outside the observation space",
+        )
