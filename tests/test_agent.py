@@ -277,3 +277,23 @@ def test_an_update_with_target_critics_uses_the_subset():
     expected = ((q_now - y) ** 2).mean(dim=-1).sum()
     agent.update(b)
     torch.testing.assert_close(agent.stats.read(3)["critic_loss"], float(expected))
+
+
+def test_an_elu_actor_acts_as_its_policy_forward_and_critics_take_their_own_activation():
+    from td3lab.algo.networks import Actor, Critics, PolicyLayer, policy_forward, policy_layers
+    from td3lab.config import NetworkConfig
+
+    spec = NetworkConfig(hidden=[8, 8], activation="elu", critic_activation="relu")
+    actor = Actor(3, 2, spec).eval()
+    obs = torch.randn(64, 3) * 3
+    with torch.no_grad():
+        want = actor(obs)
+        layers = policy_layers(actor)
+        numpy_layers = [PolicyLayer(w.numpy(), b.numpy(), None) for w, b, _ in layers]
+    torch.testing.assert_close(policy_forward(layers, obs, spec), want)
+    np.testing.assert_allclose(
+        policy_forward(numpy_layers, obs.numpy(), spec), want.numpy(), atol=1e-6
+    )
+    assert actor.net.spec.activation == "elu"
+    assert Critics(2, 3, 2, spec).net.spec.activation == "relu"
+    assert Critics(2, 3, 2, NetworkConfig(activation="elu")).net.spec.activation == "elu"

@@ -3,6 +3,7 @@ import dataclasses
 import pytest
 
 from td3lab.config import PRESETS, Config, from_dict, parse_set, resolve
+from td3lab.config.validation import NOT_YET
 from td3lab.errors import UsageError
 from td3lab.train.exploration import exploration_sigma
 
@@ -141,3 +142,43 @@ def test_target_critics_defaults_to_every_critic():
     old = resolve(algo="td3-3c").to_dict()
     del old["target_critics"]
     assert from_dict(old).to_dict() == resolve(algo="td3-3c").to_dict()
+
+
+def test_td7_parts_are_off_in_every_preset():
+    """TD7's fields exist with defaults that leave the paper's presets as they were."""
+    for name in PRESETS:
+        cfg = resolve(name, None, [])
+        assert not (cfg.sale or cfg.lap or cfg.target_value_clip or cfg.policy_checkpoints)
+        assert (cfg.target_update_every, cfg.actor_q, cfg.network.critic_activation) == (
+            0,
+            "first",
+            "",
+        )
+
+
+@pytest.mark.parametrize(
+    "item", [f"{name}=true" for name in NOT_YET] + ["target_update_every=250", "actor_q=mean"]
+)
+def test_a_td7_part_not_computed_yet_is_refused_not_ignored(item):
+    with pytest.raises(UsageError, match="not implemented yet"):
+        resolve("td3", None, [item])
+
+
+@pytest.mark.parametrize(
+    "item",
+    [
+        "lap_alpha=-1",
+        "lap_min_priority=0",
+        "encoder_lr=0",
+        "sale_dim=0",
+        "sale_hidden=[]",
+        "sale_activation=tanh",
+        "network.critic_activation=tanh",
+        "actor_q=max",
+        "checkpoint_episodes=0",
+        "checkpoint_reset_weight=1.5",
+    ],
+)
+def test_impossible_td7_values_are_refused(item):
+    with pytest.raises(UsageError):
+        resolve("td3", None, [item])

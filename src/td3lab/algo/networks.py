@@ -8,6 +8,7 @@ separate forward passes.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, NamedTuple
 
@@ -50,6 +51,8 @@ class EnsembleMLP(nn.Module):
     def _activation(self, x: torch.Tensor) -> torch.Tensor:
         if self.spec.activation == "leaky_relu":
             return F.leaky_relu(x, self.spec.leaky_relu_slope)
+        if self.spec.activation == "elu":
+            return F.elu(x)
         return F.relu(x)
 
     def _norm(
@@ -162,6 +165,8 @@ class Critics(nn.Module):
         super().__init__()
         self.n = n
         self.agents = agents
+        if spec.critic_activation:
+            spec = dataclasses.replace(spec, activation=spec.critic_activation)
         self.net = EnsembleMLP(n * agents, obs_dim + act_dim, 1, spec)
 
     def _inputs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -233,6 +238,8 @@ def policy_forward(layers: list[PolicyLayer], x: Any, spec: NetworkConfig) -> An
             x = (x - mean) / xp.sqrt(var + eps) * weight + bias
         if spec.activation == "leaky_relu":
             x = xp.where(x > 0, x, x * spec.leaky_relu_slope)
+        elif spec.activation == "elu":
+            x = xp.where(x > 0, x, xp.expm1(x.clip(max=0)))
         else:
             x = np.maximum(x, 0) if xp is np else torch.relu(x)
     return xp.tanh(x @ w_out + b_out)

@@ -8,7 +8,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-ACTIVATIONS = ("relu", "leaky_relu")
+ACTIVATIONS = ("relu", "leaky_relu", "elu")
+ACTOR_Q = ("first", "mean")
 NOISE_SCHEDULES = ("constant", "linear", "exponential")
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -25,6 +26,11 @@ class NetworkConfig:
     activation: str = _help("hidden activation: relu or leaky_relu", default="relu")
     leaky_relu_slope: float = _help("negative slope α of LeakyReLU", default=0.01)
     batch_norm: bool = _help("batch norm after each hidden linear layer", default=False)
+    critic_activation: str = _help(
+        "the critics' hidden activation where it differs from the actor's (TD7: elu); "
+        "empty: activation",
+        default="",
+    )
 
 
 @dataclass
@@ -91,6 +97,57 @@ class Config:
     compile: bool = _help(
         "torch.compile the update (eager, with one warning line, where it cannot)",
         default=True,
+    )
+    # TD7's parts (Fujimoto et al., 2023; docs/td7.md), each off by default.
+    sale: bool = _help(
+        "SALE: a state encoder z_s = f(s) and a state-action encoder z_sa = g(z_s, a), "
+        "trained to predict the next z_s; the actor takes z_s and the critics z_sa and z_s",
+        default=False,
+    )
+    sale_dim: int = _help("width of the SALE embeddings z_s and z_sa", default=256)
+    sale_hidden: list[int] = _help(
+        "hidden layer sizes of each SALE encoder", default_factory=lambda: [256, 256]
+    )
+    sale_activation: str = _help("hidden activation of the SALE encoders", default="elu")
+    encoder_lr: float = _help("Adam learning rate of the SALE encoders", default=3e-4)
+    actor_q: str = _help(
+        "what the actor maximises: first (Q_1, TD3) or mean (the mean over the N critics, TD7)",
+        default="first",
+    )
+    lap: bool = _help(
+        "LAP: replay sampled in proportion to max(|TD error|, lap_min_priority)^lap_alpha, "
+        "with the loss that goes with it (quadratic below lap_min_priority, linear above)",
+        default=False,
+    )
+    lap_alpha: float = _help("LAP's exponent α of the priorities", default=0.4)
+    lap_min_priority: float = _help("LAP's floor of the priorities, the loss's bend", default=1.0)
+    target_update_every: int = _help(
+        "updates between target updates, each with rate tau (TD7: 250 with tau 1, a hard "
+        "copy); 0: at every actor update, as in TD3",
+        default=0,
+    )
+    target_value_clip: bool = _help(
+        "clip the target critics' values to the range of the targets seen before the last "
+        "target update (TD7)",
+        default=False,
+    )
+    policy_checkpoints: bool = _help(
+        "TD7's policy checkpoints: train in batches at episode ends, and evaluate the policy "
+        "kept by the minimum return over its assessment episodes",
+        default=False,
+    )
+    checkpoint_episodes: int = _help(
+        "assessment episodes of a policy before checkpoint_switch_updates", default=1
+    )
+    checkpoint_episodes_late: int = _help(
+        "assessment episodes of a policy from checkpoint_switch_updates on", default=20
+    )
+    checkpoint_switch_updates: int = _help(
+        "updates after which a policy is assessed over checkpoint_episodes_late episodes",
+        default=750_000,
+    )
+    checkpoint_reset_weight: float = _help(
+        "factor of the kept policy's minimum return at checkpoint_switch_updates", default=0.9
     )
     network: NetworkConfig = field(default_factory=NetworkConfig)
 

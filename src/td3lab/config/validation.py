@@ -11,9 +11,11 @@ import typing
 from typing import Any
 
 from td3lab.checks import INT64_MAX
-from td3lab.config.schema import ACTIVATIONS, NOISE_SCHEDULES, PRECISIONS, Config
+from td3lab.config.schema import ACTIVATIONS, ACTOR_Q, NOISE_SCHEDULES, PRECISIONS, Config
 from td3lab.errors import UsageError
 
+MAX_LAYERS = 64
+MAX_WIDTH = 65_536
 # Upper bounds on sizes, far above any real run, so that an impossible value is refused
 # with one line rather than allocated or looped over; memory is checked separately
 # against the machine (td3lab.train.memory).
@@ -31,10 +33,13 @@ LIMITS: dict[str, int] = {
     "log_every": 10**12,
     "checkpoint_every": 10**12,
     "keep_checkpoints": 1_000,
+    "sale_dim": MAX_WIDTH,
+    "target_update_every": 10**12,
+    "checkpoint_episodes": 100_000,
+    "checkpoint_episodes_late": 100_000,
+    "checkpoint_switch_updates": 10**12,
     "seed": INT64_MAX,
 }
-MAX_LAYERS = 64
-MAX_WIDTH = 65_536
 # A label or an environment id: what Gymnasium's ids are made of, and nothing that a
 # shell, a path or an HTML page could read as more than text.
 _LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}$")
@@ -72,6 +77,7 @@ def validate(cfg: Config) -> None:
         *_schedule_rules(cfg),
         *_device_rules(cfg),
         *_network_rules(cfg),
+        *_td7_rules(cfg),
     ]
     for ok, message in rules:
         if not ok:
@@ -173,6 +179,43 @@ def _network_rules(cfg: Config) -> list[Rule]:
             f"network.activation must be one of {ACTIVATIONS}",
         ),
         (cfg.network.leaky_relu_slope >= 0, "network.leaky_relu_slope must be >= 0"),
+        (
+            cfg.network.critic_activation in ("", *ACTIVATIONS),
+            f"network.critic_activation must be empty or one of {ACTIVATIONS}",
+        ),
+    ]
+
+
+# TD7's parts that this td3lab does not compute yet: refused, never silently ignored.
+NOT_YET = ("sale", "lap", "target_value_clip", "policy_checkpoints")
+
+
+def _td7_rules(cfg: Config) -> list[Rule]:
+    """TD7's parts (docs/td7.md)."""
+    hidden = cfg.sale_hidden
+    return [
+        *[(not getattr(cfg, name), f"{name} is not implemented yet") for name in NOT_YET],
+        (cfg.target_update_every == 0, "target_update_every is not implemented yet"),
+        (cfg.actor_q == "first", "actor_q mean is not implemented yet"),
+        (cfg.actor_q in ACTOR_Q, f"actor_q must be one of {ACTOR_Q}"),
+        (cfg.sale_dim >= 1, "sale_dim must be positive"),
+        (1 <= len(hidden) <= MAX_LAYERS, f"sale_hidden needs 1 to {MAX_LAYERS} layers"),
+        (
+            all(1 <= h <= MAX_WIDTH for h in hidden),
+            f"sale_hidden sizes must be in [1, {MAX_WIDTH:,}]",
+        ),
+        (cfg.sale_activation in ACTIVATIONS, f"sale_activation must be one of {ACTIVATIONS}"),
+        (cfg.encoder_lr > 0, "encoder_lr must be positive"),
+        (cfg.lap_alpha >= 0, "lap_alpha must be >= 0"),
+        (cfg.lap_min_priority > 0, "lap_min_priority must be positive"),
+        (cfg.target_update_every >= 0, "target_update_every must be >= 0"),
+        (cfg.checkpoint_episodes >= 1, "checkpoint_episodes must be at least 1"),
+        (cfg.checkpoint_episodes_late >= 1, "checkpoint_episodes_late must be at least 1"),
+        (cfg.checkpoint_switch_updates >= 0, "checkpoint_switch_updates must be >= 0"),
+        (
+            0 < cfg.checkpoint_reset_weight <= 1,
+            "checkpoint_reset_weight must be in (0, 1]",
+        ),
     ]
 
 
