@@ -21,8 +21,10 @@ from td3lab.algo.agent_state import (
     UpdateStats,
     check_module,
     check_optimizer,
+    check_value_clip,
     load_optimizer,
     optimizer_state,
+    value_clip_state,
 )
 from td3lab.algo.td3 import Batch
 from td3lab.checks import check_generator, is_count, need
@@ -62,6 +64,11 @@ class TD3Agent:
         self.generator.manual_seed(cfg.seed + 1)
         self.updates = 0
         self.actor_updates = 0
+        # TD7's value clipping state (None when off), LAP's priorities of the last update's
+        # batch (None when off), and whether the last update updated the targets.
+        self.value_clip = build.value_clip(cfg, self.device)
+        self.priorities: torch.Tensor | None = None
+        self.target_updated = False
         self.has_critics = True  # False for an exported actor alone (no trained critics)
         self.stats = UpdateStats(self.device)
         # fp32 or bf16
@@ -105,32 +112,50 @@ class TD3Agent:
         return (self.updates + 1) % self.cfg.policy_delay == 0
 
     def update(self, batch: Batch) -> None:
-        """One critic update and, every `policy_delay` updates, one actor and target update."""
+        """One critic update and, every `policy_delay` updates, one actor update; then the
+        targets' update where it is due (`target_update_due`). With LAP, `priorities` holds
+        the batch's new priorities, for the buffer."""
         noise = self.smoothing_noise(batch.obs.shape[0])
         members = self.target_members()
         full = self.actor_update_due()
+        priorities = None
         if self._compiled is not None:
             try:
-                self._update_compiled(batch, noise, members, full)
+                priorities = self._update_compiled(batch, noise, members, full)
             except fast.CompileFailed as e:
                 warn_once(f"{e}; the update runs eagerly")
                 self._compiled = None
         if self._compiled is None:
-            self._update_eager(batch, noise, members, full)
+            priorities = self._update_eager(batch, noise, members, full)
+        self.priorities = priorities
         self.updates += 1
         self.stats.n_critic += 1
         if full:
             self.actor_updates += 1
             self.stats.n_actor += 1
+        self.target_updated = target_update_due(self.cfg, self.updates, full)
+        if self.target_updated:
+            self._update_targets()
+
+    def _update_targets(self) -> None:
+        """Everything a target update does, after the update that it follows: the one place
+        for it. With `target_update_every` the targets' soft update (rate τ; τ = 1 copies)
+        is made here; without, it is already made inside the actor update (the same graph).
+        Then TD7's value clipping range becomes the running max and min of the targets."""
+        if self.cfg.target_update_every > 0:
+            td3.update_targets(self.nets, self.cfg)
+        if self.value_clip is not None:
+            self.value_clip.refresh()
 
     def _update_eager(
         self, batch: Batch, noise: torch.Tensor | None, members: torch.Tensor | None, full: bool
-    ) -> None:
+    ) -> torch.Tensor | None:
         sums = self.stats.sums
         with fast.autocast(self.precision, self.device):
-            stats = td3.update_critics(
-                self.nets, self.cfg, batch, noise, self._minimize_critics, members
-            )
+            stats, priorities = td3.update_critics(
+                self.nets, self.cfg, batch, noise, self._minimize_critics, members,
+                self.value_clip,
+            )  # fmt: skip
             with torch.no_grad():
                 sums[:3] += stats
             if full:
@@ -139,29 +164,18 @@ class TD3Agent:
                 )
                 with torch.no_grad():
                     sums[3] += loss
+        return priorities
 
     def _update_compiled(
         self, batch: Batch, noise: torch.Tensor | None, members: torch.Tensor | None, full: bool
-    ) -> None:
+    ) -> torch.Tensor | None:
         compiled, sums = self._compiled, self.stats.sums
         critic_adam = fast.adam_state(self.critic_optimizer)
+        args = (self.nets, self.cfg, self.precision, batch, noise, members, critic_adam)
         if full:
             actor_adam = fast.adam_state(self.actor_optimizer)
-            compiled.full(
-                self.nets,
-                self.cfg,
-                self.precision,
-                batch,
-                noise,
-                members,
-                critic_adam,
-                actor_adam,
-                sums,
-            )
-        else:
-            compiled.critic(
-                self.nets, self.cfg, self.precision, batch, noise, members, critic_adam, sums
-            )
+            return compiled.full(*args, actor_adam, sums, None, self.value_clip)
+        return compiled.critic(*args, sums, self.value_clip)
 
     def smoothing_noise(self, batch_size: int) -> torch.Tensor | None:
         """Standard normal draws for the target smoothing, drawn eagerly from the agent's
@@ -187,6 +201,7 @@ class TD3Agent:
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
         """Everything the agent needs to go on as if never stopped: tensors, and JSON values."""
+        clip = {} if self.value_clip is None else {"value_clip": value_clip_state(self.value_clip)}
         return {
             **{name: dict(net.state_dict()) for name, net in self.networks().items()},
             **{name: optimizer_state(getattr(self, name)) for name in OPTIMIZERS},
@@ -194,6 +209,7 @@ class TD3Agent:
             "updates": self.updates,
             "actor_updates": self.actor_updates,
             "stats": self.stats.state_dict(),
+            **clip,
         }
 
     def check_state_dict(
@@ -210,6 +226,8 @@ class TD3Agent:
         expected = set(networks) | (
             {*OPTIMIZERS, "generator", "updates", "actor_updates", "stats"} if whole else set()
         )
+        if whole and self.value_clip is not None:
+            expected.add("value_clip")
         need(isinstance(state, dict), "no agent state")
         wrong = sorted(set(state) ^ expected)
         need(not wrong, f"agent state has the parts {wrong} wrong")
@@ -236,6 +254,9 @@ class TD3Agent:
             ):
                 check_optimizer(getattr(self, name), state[name], name, steps)
             self.stats.check(state["stats"], updates, actor_updates, self.cfg)
+            if self.value_clip is not None:
+                targets = target_updates(self.cfg, updates)
+                check_value_clip(state["value_clip"], self.value_clip, targets, updates)
 
     def load_state_dict(
         self,
@@ -255,3 +276,19 @@ class TD3Agent:
             self.generator.set_state(state["generator"])
             self.updates, self.actor_updates = state["updates"], state["actor_updates"]
             self.stats.load_state_dict(state["stats"])
+            if self.value_clip is not None:
+                for name, t in state["value_clip"].items():
+                    getattr(self.value_clip, name).copy_(t)
+
+
+def target_update_due(cfg: Config, updates: int, full: bool) -> bool:
+    """Whether the update that brought the count to `updates` (an actor update if `full`)
+    updates the targets: every `target_update_every`-th update, or every actor update."""
+    every = cfg.target_update_every
+    return updates % every == 0 if every > 0 else full
+
+
+def target_updates(cfg: Config, updates: int) -> int:
+    """How many target updates `updates` updates have made."""
+    every = cfg.target_update_every
+    return updates // every if every > 0 else updates // cfg.policy_delay

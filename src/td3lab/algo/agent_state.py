@@ -64,6 +64,37 @@ class UpdateStats:
         self.n_critic, self.n_actor = state["n_critic"], state["n_actor"]
 
 
+VALUE_CLIP = ("lo", "hi", "vmax", "vmin")
+
+
+def value_clip_state(clip: Any) -> dict[str, torch.Tensor]:
+    return {name: getattr(clip, name) for name in VALUE_CLIP}
+
+
+def check_value_clip(state: Any, like: Any, target_updates: int, updates: int) -> None:
+    """TD7's value clipping state against `like` (the agent's `td3.ValueClip`): finite
+    tensors of its shape, lo ≤ hi; the range [0, 0] before the first target update and
+    within the running min and max after it; the running min and max as they start before
+    the first update."""
+    need(isinstance(state, dict) and set(state) == set(VALUE_CLIP),
+          "value clipping state is not td3lab's")  # fmt: skip
+    for name in VALUE_CLIP:
+        check_tensor(state[name], getattr(like, name), f"value_clip.{name}")
+    lo, hi, vmax, vmin = (state[name] for name in VALUE_CLIP)
+    need(bool((lo <= hi).all()), "value_clip.lo is above value_clip.hi")
+    if target_updates == 0:
+        need(bool((lo == 0).all() and (hi == 0).all()),
+              "value_clip's range should be [0, 0] before the first target update")  # fmt: skip
+    else:
+        need(bool((vmin <= lo).all() and (hi <= vmax).all()),
+              "value_clip's range is outside the targets' running min and max")  # fmt: skip
+    if updates == 0:
+        fresh = bool((vmax == -1e8).all() and (vmin == 1e8).all())
+        need(fresh, "value_clip's running max and min should be -1e8 and 1e8 before any update")
+    else:
+        need(bool((vmin <= vmax).all()), "value_clip.vmin is above value_clip.vmax")
+
+
 def check_tensor(value: Any, like: torch.Tensor, what: str, shape: Any = None) -> None:
     shape = tuple(like.shape) if shape is None else tuple(shape)
     need(isinstance(value, torch.Tensor), f"{what} is not a tensor")

@@ -33,6 +33,20 @@ def networks(
     return nets
 
 
+def value_clip(cfg: Config, device: torch.device, agents: int = 1) -> td3.ValueClip | None:
+    """TD7's value clipping state where the config asks for it, as the reference starts it:
+    the range [0, 0] (so y = r until the first target update), the running max −1e8 and
+    min 1e8; `[1]` per agent, `[K, 1]` for K agents."""
+    if not cfg.target_value_clip:
+        return None
+    shape = (1,) if agents == 1 else (agents, 1)
+
+    def full(value: float) -> torch.Tensor:
+        return torch.full(shape, value, dtype=torch.float32, device=device)
+
+    return td3.ValueClip(lo=full(0.0), hi=full(0.0), vmax=full(-1e8), vmin=full(1e8))
+
+
 def acting(actor: Actor, spec: NetworkConfig, device: torch.device) -> Callable:
     """μ(s) as a NumPy array, on views of `actor`'s weights (`fast.acting`)."""
     return fast.acting(policy_layers(actor), spec, device)

@@ -204,14 +204,16 @@ def critic_stage(
     members: torch.Tensor | None,
     critic_adam: AdamState,
     sums: torch.Tensor,
-) -> None:
+    clip: td3.ValueClip | None = None,
+) -> torch.Tensor | None:
     """A critic-only update, from the batch to the new weights and the logged sums (`[4]`,
-    or `[K, 4]` for K agents)."""
+    or `[K, 4]` for K agents); returns LAP's priorities (`td3.update_critics`)."""
     minimize = backward_in_forward_dtypes(adam_minimize(critic_adam), precision)
     with autocast(precision, batch.obs.device):
-        stats = td3.update_critics(nets, cfg, batch, noise, minimize, members)
+        stats, priority = td3.update_critics(nets, cfg, batch, noise, minimize, members, clip)
     with torch.no_grad():
         sums[..., :3] += stats
+    return priority
 
 
 def full_stage(
@@ -225,14 +227,17 @@ def full_stage(
     actor_adam: AdamState,
     sums: torch.Tensor,
     taus: tuple[td3.Tau, td3.Tau] | None = None,
-) -> None:
-    """A critic update, then the actor update and the soft update of the targets."""
-    critic_stage(nets, cfg, precision, batch, noise, members, critic_adam, sums)
+    clip: td3.ValueClip | None = None,
+) -> torch.Tensor | None:
+    """A critic update, then the actor update and the soft update of the targets (unless
+    `cfg.target_update_every` leaves that to the agent); returns LAP's priorities."""
+    priority = critic_stage(nets, cfg, precision, batch, noise, members, critic_adam, sums, clip)
     minimize = backward_in_forward_dtypes(adam_minimize(actor_adam), precision)
     with autocast(precision, batch.obs.device):
         actor_loss = td3.update_actor_and_targets(nets, cfg, batch.obs, minimize, taus)
     with torch.no_grad():
         sums[..., 3] += actor_loss
+    return priority
 
 
 class Compiled:

@@ -174,9 +174,14 @@ class Critics(nn.Module):
         return x if self.agents == 1 else x.repeat(self.n, 1, 1)
 
     def forward(
-        self, obs: torch.Tensor, act: torch.Tensor, batch_stats: bool | None = None
+        self,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        batch_stats: bool | None = None,
+        detach_params: bool = False,
     ) -> torch.Tensor:
-        out = self.net(self._inputs(obs, act), batch_stats=batch_stats).squeeze(-1)
+        x = self._inputs(obs, act)
+        out = self.net(x, batch_stats=batch_stats, detach_params=detach_params).squeeze(-1)
         return out if self.agents == 1 else out.view(self.n, self.agents, -1)
 
     def q1(

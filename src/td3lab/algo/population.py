@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from td3lab.algo import build, fast
-from td3lab.algo.agent import NETWORKS, TD3Agent
+from td3lab.algo import build, fast, td3
+from td3lab.algo.agent import NETWORKS, TD3Agent, target_update_due
 from td3lab.algo.td3 import Batch
 from td3lab.config import Config, population_key
 from td3lab.text import warn_once
@@ -33,11 +33,16 @@ from td3lab.text import warn_once
 
 class Scalars(NamedTuple):
     """The per-agent scalars `td3.td_target` reads, as tensors that broadcast over an
-    agent's `[K, B, ·]` rows."""
+    agent's `[K, B, ·]` rows, and the shared settings the update reads (TD7's parts)."""
 
     gamma: torch.Tensor  # [K, 1]
     target_policy_noise: torch.Tensor  # [K, 1, 1]
     target_noise_clip: torch.Tensor  # [K, 1, 1]
+    actor_q: str
+    lap: bool
+    lap_alpha: float
+    lap_min_priority: float
+    target_update_every: int
 
 
 def can_share(configs: Sequence[Config]) -> bool:
@@ -107,7 +112,15 @@ class PopulationAgent:
             self._column([c.gamma for c in configs], 1),
             self._column([c.target_policy_noise for c in configs], 2),
             self._column([c.target_noise_clip for c in configs], 2),
+            cfg.actor_q,
+            cfg.lap,
+            cfg.lap_alpha,
+            cfg.lap_min_priority,
+            cfg.target_update_every,
         )
+        self.value_clip = build.value_clip(cfg, self.device, agents=self.k)
+        self.priorities: torch.Tensor | None = None  # [K, B], LAP's: row k for agent k
+        self.target_updated = False
         self.smoothing = any(c.target_policy_noise > 0 for c in configs)
         self.updates = first.updates
         self.sums = torch.zeros((self.k, 4), dtype=torch.float64, device=self.device)
@@ -163,45 +176,54 @@ class PopulationAgent:
         return (self.updates + 1) % self.cfg.policy_delay == 0
 
     def update(self, batch: Batch) -> None:
-        """One update of every agent on its own rows of `batch` (`[K, B, ·]`)."""
+        """One update of every agent on its own rows of `batch` (`[K, B, ·]`); then the
+        targets' update where it is due, as each agent alone (`TD3Agent.update`)."""
         noise = self._smoothing_noise(batch.obs.shape[1])
         members = self._target_members()
         full = self.actor_update_due()
-        args = (self.nets, self.scalars)
+        args = (self.nets, self.scalars, self.precision, batch, noise, members)
         critic_adam = self.critic_adam.state()
         actor_adam = self.actor_adam.state() if full else None
+        clip = self.value_clip
+        priorities = None
         if self._compiled is not None:
             try:
                 if full:
-                    self._compiled.full(
-                        *args, self.precision, batch, noise, members, critic_adam,
-                        actor_adam, self.sums, self.taus,
-                    )  # fmt: skip
-                else:
-                    self._compiled.critic(
-                        *args, self.precision, batch, noise, members, critic_adam, self.sums
+                    priorities = self._compiled.full(
+                        *args, critic_adam, actor_adam, self.sums, self.taus, clip
                     )
+                else:
+                    priorities = self._compiled.critic(*args, critic_adam, self.sums, clip)
             except fast.CompileFailed as e:
                 warn_once(f"{e}; the update runs eagerly")
                 self._compiled = None
                 self._share_engine()
         if self._compiled is None:
             if full:
-                fast.full_stage(
-                    *args, self.precision, batch, noise, members, critic_adam, actor_adam,
-                    self.sums, self.taus,
-                )  # fmt: skip
-            else:
-                fast.critic_stage(
-                    *args, self.precision, batch, noise, members, critic_adam, self.sums
+                priorities = fast.full_stage(
+                    *args, critic_adam, actor_adam, self.sums, self.taus, clip
                 )
+            else:
+                priorities = fast.critic_stage(*args, critic_adam, self.sums, clip)
+        self.priorities = priorities
         self.updates += 1
+        self.target_updated = target_update_due(self.cfg, self.updates, full)
         for agent in self.agents:
             agent.updates += 1
             agent.stats.n_critic += 1
             if full:
                 agent.actor_updates += 1
                 agent.stats.n_actor += 1
+            agent.target_updated = self.target_updated
+        if self.target_updated:
+            self._update_targets()
+
+    def _update_targets(self) -> None:
+        """`TD3Agent._update_targets` for all K, each with its own τ: the one place for it."""
+        if self.cfg.target_update_every > 0:
+            td3.update_targets(self.nets, self.scalars, self.taus)
+        if self.value_clip is not None:
+            self.value_clip.refresh()
 
     def _smoothing_noise(self, batch_size: int) -> torch.Tensor | None:
         """Each agent's draws from its own generator, as it would draw them alone."""
@@ -252,6 +274,9 @@ class PopulationAgent:
                 _move(_agent_slice(net, moments.exp_avgs[j], i), state.exp_avgs[j], to_agent)
                 _move(_agent_slice(net, moments.exp_avg_sqs[j], i), state.exp_avg_sqs[j], to_agent)
                 _move(moments.steps[j], state.steps[j], to_agent)
+        if self.value_clip is not None:
+            for mine, theirs in zip(self.value_clip, agent.value_clip, strict=True):
+                _move(mine[i], theirs, to_agent)
 
 
 def _check_agents(agents: Sequence[TD3Agent]) -> None:
