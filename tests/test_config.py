@@ -156,9 +156,7 @@ def test_td7_parts_are_off_in_every_preset():
         )
 
 
-@pytest.mark.parametrize(
-    "item", [f"{name}=true" for name in NOT_YET] + ["target_update_every=250", "actor_q=mean"]
-)
+@pytest.mark.parametrize("item", [f"{name}=true" for name in NOT_YET])
 def test_a_td7_part_not_computed_yet_is_refused_not_ignored(item):
     with pytest.raises(UsageError, match="not implemented yet"):
         resolve("td3", None, [item])

@@ -187,7 +187,7 @@ def _network_rules(cfg: Config) -> list[Rule]:
 
 
 # TD7's parts that this td3lab does not compute yet: refused, never silently ignored.
-NOT_YET = ("sale", "lap", "target_value_clip", "policy_checkpoints")
+NOT_YET = ("sale", "policy_checkpoints")
 
 
 def _td7_rules(cfg: Config) -> list[Rule]:
@@ -195,8 +195,6 @@ def _td7_rules(cfg: Config) -> list[Rule]:
     hidden = cfg.sale_hidden
     return [
         *[(not getattr(cfg, name), f"{name} is not implemented yet") for name in NOT_YET],
-        (cfg.target_update_every == 0, "target_update_every is not implemented yet"),
-        (cfg.actor_q == "first", "actor_q mean is not implemented yet"),
         (cfg.actor_q in ACTOR_Q, f"actor_q must be one of {ACTOR_Q}"),
         (cfg.sale_dim >= 1, "sale_dim must be positive"),
         (1 <= len(hidden) <= MAX_LAYERS, f"sale_hidden needs 1 to {MAX_LAYERS} layers"),

@@ -1,4 +1,5 @@
-"""Replay buffer: preallocated tensors, uniform sampling from its own generator."""
+"""Replay buffer: preallocated tensors, uniform sampling from its own generator, or LAP's
+sampling in proportion to stored priorities (TD7)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,11 @@ from td3lab.algo.td3 import Batch
 from td3lab.checks import check_generator, is_count, need
 
 FIELDS = Batch._fields  # one row of the buffer: what a batch holds
+# LAP's sampling draws a block of this many priorities in proportion to the block's sum,
+# then a transition in the block in proportion to its priority: p_i / Σp either way, at
+# the cost of sums over blocks and a cumsum of B blocks, not a cumsum of the whole buffer
+# (about √(capacity / B) minimises their sum; docs/td7.md has the measurements).
+BLOCK = 64
 
 
 class ReplayBuffer:
@@ -22,8 +28,15 @@ class ReplayBuffer:
     """
 
     def __init__(
-        self, capacity: int, obs_dim: int, act_dim: int, device: torch.device, seed: int
+        self,
+        capacity: int,
+        obs_dim: int,
+        act_dim: int,
+        device: torch.device,
+        seed: int,
+        prioritized: bool = False,
     ) -> None:
+        """`prioritized`: LAP's priorities and sampling (TD7); else uniform sampling."""
         self.capacity = capacity
         self.device = device
         self.obs = torch.zeros((capacity, obs_dim), dtype=torch.float32, device=device)
@@ -35,6 +48,15 @@ class ReplayBuffer:
         self.size = 0
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(seed)
+        self.prioritized = prioritized
+        # The indices of the last batch sampled, for `update_priority`.
+        self.indices: torch.Tensor | None = None
+        if prioritized:
+            # Zeros past the capacity, to whole blocks; `priority` is the buffer's part.
+            blocks = -(-capacity // BLOCK)
+            self._blocks = torch.zeros(blocks * BLOCK, dtype=torch.float32, device=device)
+            self.priority = self._blocks[:capacity]
+            self.max_priority = torch.ones((), dtype=torch.float32, device=device)
         # On the CPU, NumPy views of the same memory: `add` writes a row without making a
         # tensor per field. The tensors stay the buffer; they are never replaced (a
         # checkpoint is loaded into them in place).
@@ -57,6 +79,8 @@ class ReplayBuffer:
         if self._rows is not None:
             o, a, r, n, t = self._rows
             o[i], a[i], r[i], n[i], t[i] = obs, action, reward, next_obs, terminated
+            if self.prioritized:
+                self.priority[i] = self.max_priority
             self.pos = (i + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
             return
@@ -65,28 +89,63 @@ class ReplayBuffer:
         self.rewards[i] = float(reward)
         self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
         self.terminated[i] = float(terminated)
+        if self.prioritized:
+            self.priority[i] = self.max_priority
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, batch_size: int) -> Batch:
-        idx = torch.randint(
-            0, self.size, (batch_size,), device=self.device, generator=self.generator
-        )
+        """A batch drawn with replacement, uniformly or (prioritized) in proportion to the
+        priorities; its indices stay in `indices`."""
+        if self.prioritized:
+            idx = self._sample_prioritized(batch_size)
+        else:
+            idx = torch.randint(
+                0, self.size, (batch_size,), device=self.device, generator=self.generator
+            )
+        self.indices = idx
         # index_select, not t[idx]: the same rows, several times faster from a large buffer.
         return Batch(*(t.index_select(0, idx) for t in self.fields()))
+
+    def _sample_prioritized(self, batch_size: int) -> torch.Tensor:
+        """Indices with P(i) = p_i / Σp: a block of `BLOCK` with probability its sum over
+        Σp, then i in it with probability p_i over the block's sum (two uniform draws per
+        index from the buffer's generator). Each level is the reference's cumsum and
+        searchsorted (the first cumulative sum ≥ u·total), over the filled blocks."""
+        blocks = self._blocks[: -(-self.size // BLOCK) * BLOCK].view(-1, BLOCK)
+        u = torch.rand((2, batch_size), device=self.device, generator=self.generator)
+        sums = torch.cumsum(blocks.sum(dim=1), 0)
+        block = torch.searchsorted(sums, u[0] * sums[-1])
+        rows = torch.cumsum(blocks.index_select(0, block), 1)
+        within = torch.searchsorted(rows, (u[1] * rows[:, -1]).unsqueeze(1)).squeeze(1)
+        return block * BLOCK + within
+
+    def update_priority(self, indices: torch.Tensor, priority: torch.Tensor) -> None:
+        """LAP: the sampled transitions' new priorities; the max priority (what new
+        transitions get) rises to their max. A repeated index keeps one of its values."""
+        priority = priority.detach().to(self.priority.dtype)
+        self.priority[indices] = priority
+        torch.maximum(self.max_priority, priority.max(), out=self.max_priority)
+
+    def reset_max_priority(self) -> None:
+        """LAP, at each target update: the max priority becomes the max of those stored."""
+        self.max_priority.copy_(self.priority[: self.size].max())
 
     def __len__(self) -> int:
         return self.size
 
     def state_dict(self) -> dict[str, Any]:
         """The stored transitions (the filled rows only), the write position and the
-        sampling generator."""
+        sampling generator; with LAP the stored priorities and the max priority."""
         n = self.size
-        return {
+        state = {
             **{name: getattr(self, name)[:n] for name in FIELDS},
             "pos": self.pos,
             "generator": self.generator.get_state(),
         }
+        if self.prioritized:
+            state |= {"priority": self.priority[:n], "max_priority": self.max_priority}
+        return state
 
     def check_state_dict(
         self,
@@ -99,11 +158,14 @@ class ReplayBuffer:
         [-1, 1], terminated 0 or 1, a position the fill allows and, given `size` and `pos`,
         the loop's; given `bounds` (the observation space's low and high), observations
         within them where they are finite; a generator state the sampler can take."""
+        lap = {"priority", "max_priority"} if self.prioritized else set()
         need(
-            isinstance(state, dict) and set(state) == {*FIELDS, "pos", "generator"},
+            isinstance(state, dict) and set(state) == {*FIELDS, "pos", "generator", *lap},
             "replay buffer state is not td3lab's",
         )
         n = self._check_tensors(state)
+        if self.prioritized:
+            self._check_priorities(state, n)
         need(
             bool((state["actions"].abs() <= 1).all()),
             "buffer.actions holds actions outside [-1, 1]",
@@ -144,6 +206,30 @@ class ReplayBuffer:
             )
         return n
 
+    def _check_priorities(self, state: dict[str, Any], n: int) -> None:
+        """LAP's priorities: one finite, non-negative float32 per row; the max priority a
+        finite positive 0-d float32, at least every stored priority (it only rises with
+        them and falls to their max)."""
+        p, top = state["priority"], state["max_priority"]
+        need(
+            isinstance(p, torch.Tensor) and tuple(p.shape) == (n,) and p.dtype == torch.float32,
+            f"buffer.priority is not ({n},) torch.float32",
+        )
+        need(bool(torch.isfinite(p).all()), "buffer.priority holds NaN or infinite values")
+        need(bool((p >= 0).all()), "buffer.priority holds negative values")
+        need(
+            isinstance(top, torch.Tensor) and top.shape == () and top.dtype == torch.float32,
+            "buffer.max_priority is not a 0-d torch.float32",
+        )
+        need(
+            bool(torch.isfinite(top)) and float(top) > 0,
+            f"buffer.max_priority {float(top)!r} is not a positive number",
+        )
+        need(
+            n == 0 or float(top) >= float(p.max()),
+            "buffer.max_priority is below a stored priority",
+        )
+
     def _check_position(self, at: Any, n: int, size: int | None, pos: int | None) -> None:
         """The write position `at` one the fill of `n` rows allows and, given `size` and
         `pos`, the loop's."""
@@ -167,6 +253,10 @@ class ReplayBuffer:
         n, pos, generator = state["obs"].shape[0], state["pos"], state["generator"]
         for name in FIELDS:
             getattr(self, name)[:n] = state[name].to(self.device)
+        if self.prioritized:
+            self.priority.zero_()
+            self.priority[:n] = state["priority"].to(self.device)
+            self.max_priority.copy_(state["max_priority"])
         self.size, self.pos = n, pos
         self.generator.set_state(generator)
 

@@ -91,17 +91,21 @@ class Loop:
                 # (with train_freq K > 1: K updates back to back every K steps).
                 step = self.step
                 if step >= cfg.learning_starts and step % cfg.train_freq == 0:
-                    batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
-                    # A critic-only update leaves the actor as it is, so the next step's
-                    # action does not wait for it: collect that step first and run both
-                    # updates back to back. The same run in another order, which switches
-                    # half as often between updates and environment steps (docs/speed.md).
-                    if self._can_collect_ahead():
-                        self._collect(bar)
-                        batches.append((self.step, self._sample()))
-                    for at, batch in batches:
-                        self.agent.update(batch)
-                        self._each(lambda i, m, at=at: m.train_row(at))
+                    if cfg.lap:  # each batch sampled after the last update's priorities
+                        for _ in range(cfg.train_freq):
+                            self._update(step, self._sample())
+                    else:
+                        batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
+                        # A critic-only update leaves the actor as it is, so the next step's
+                        # action does not wait for it: collect that step first and run both
+                        # updates back to back. The same run in another order, which
+                        # switches half as often between updates and environment steps
+                        # (docs/speed.md).
+                        if self._can_collect_ahead():
+                            self._collect(bar)
+                            batches.append((self.step, self._sample()))
+                        for at, batch in batches:
+                            self._update(at, batch)
 
                 if self._eval_due(self.step):
                     self._evaluate()
@@ -178,13 +182,30 @@ class Loop:
         batches = [m.sample(size) for m in self.members]
         return Batch(*(torch.stack(field) for field in zip(*batches, strict=True)))
 
+    def _update(self, at: int, batch: Batch) -> None:
+        """One update on `batch` (every member's at once), made at step `at`; with LAP the
+        batch's new priorities into each member's buffer (row k of a population's)."""
+        agent = self.agent
+        agent.update(batch)
+        if self.cfg.lap:
+            single = self.population is None
+
+            def write(i: int, m: Member) -> None:
+                p = agent.priorities if single else agent.priorities[i]
+                m.write_priorities(p, agent.target_updated)
+
+            self._each(write)
+        self._each(lambda i, m: m.train_row(at))
+
     def _can_collect_ahead(self) -> bool:
         """Whether the next step may be collected before this step's update: the update
         leaves the actor as it is (not an actor update), and nothing between the two steps
-        reads the critics or saves the run (an evaluation, a checkpoint, a stop)."""
+        reads the critics or saves the run (an evaluation, a checkpoint, a stop). Never
+        with LAP: a batch is sampled only after the last update wrote its priorities."""
         cfg, step = self.cfg, self.step
         return (
-            cfg.train_freq == 1
+            not cfg.lap
+            and cfg.train_freq == 1
             and not self.agent.actor_update_due()
             and step < cfg.total_steps
             and not self._eval_due(step)

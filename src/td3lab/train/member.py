@@ -71,7 +71,9 @@ class Member:
         fast.prepare_process(self.device)
         seed_everything(cfg.seed)
         self.agent = TD3Agent(cfg, obs_dim, act_dim, self.device, precision, compile)
-        self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, self.device, cfg.seed + 2)
+        self.buffer = ReplayBuffer(
+            cfg.buffer_size, obs_dim, act_dim, self.device, cfg.seed + 2, prioritized=cfg.lap
+        )
         self.exploration = Exploration(cfg, act_dim)
         self.counters = Counters()
         self.episode = Episode(obs_dim, act_dim)
@@ -158,6 +160,13 @@ class Member:
     def sample(self, size: int) -> Batch:
         """A batch of `size` from this run's buffer, with its own generator."""
         return self.buffer.sample(size)
+
+    def write_priorities(self, priorities: Any, target_updated: bool) -> None:
+        """LAP: the priorities of the batch just trained on (sampled last, `sample`) into
+        the buffer; at a target update, the max priority reset to the stored max."""
+        self.buffer.update_priority(self.buffer.indices, priorities)
+        if target_updated:
+            self.buffer.reset_max_priority()
 
     def train_row(self, step: int) -> None:
         """The train row of the update just made at `step`, when one is due."""

@@ -79,6 +79,7 @@ def need(cfg: Config, obs_dim: int, act_dim: int, buffer: bool = True) -> Need:
     actor, critic = network_parameters(cfg, obs_dim, act_dim)
     params = actor + cfg.n_critics * critic
     row = 2 * obs_dim + act_dim + 2  # obs, next_obs, action, reward, terminated
+    row += cfg.lap  # LAP's priority
     # Forward and backward activations of the actor and of every critic and its target.
     activations = cfg.batch_size * sum(net.hidden) * (1 + 2 * cfg.n_critics) * 4
     # The loop samples train_freq batches at once, and one more when it collects ahead.
