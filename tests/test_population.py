@@ -57,6 +57,8 @@ def stack(bs):
 
 
 MEMBERS = [(0, 1e-3, 0.005), (1, 3e-4, 0.01), (2, 2e-3, 0.05)]
+# TD7's target parts and LAP (each member its own τ on its targets every 3 updates).
+TD7_PARTS = ["lap=true", "target_value_clip=true", "target_update_every=3", "actor_q='mean'"]
 
 
 @pytest.mark.parametrize(
@@ -68,6 +70,7 @@ MEMBERS = [(0, 1e-3, 0.005), (1, 3e-4, 0.01), (2, 2e-3, 0.05)]
         ("td3-3c", ["target_critics=2"], 4),
         ("td3", ["gamma=0.9", "target_policy_noise=0.3", "target_noise_clip=0.4"], 4),
         ("td3-new-layers", ["network.hidden=[32,24]"], 1),
+        ("td3", TD7_PARTS, 7),
     ],
 )
 def test_population_update_equals_separate_updates(algo, sets, updates):
@@ -84,6 +87,10 @@ def test_population_update_equals_separate_updates(algo, sets, updates):
         for agent, b in zip(solo, bs, strict=True):
             agent.update(b)
         pop.update(stack(bs))
+        assert all(a.target_updated == pop.target_updated for a in solo)
+        if pop.priorities is not None:  # LAP: row k is agent k's
+            for i, alone in enumerate(solo):
+                assert torch.allclose(pop.priorities[i], alone.priorities, atol=1e-5)
     hidden = len(solo[0].cfg.network.hidden)
     norm_biases = (
         {f"net.biases.{j}" for j in range(hidden)} if solo[0].cfg.network.batch_norm else set()
@@ -110,6 +117,8 @@ def test_population_update_equals_separate_updates(algo, sets, updates):
         assert m["actor_updates"] == a["actor_updates"]
         assert torch.allclose(m["stats"]["sums"], a["stats"]["sums"], rtol=1e-5)
         assert torch.equal(m["generator"], a["generator"])
+        for key, t in a.get("value_clip", {}).items():
+            assert torch.allclose(m["value_clip"][key], t, atol=1e-5), key
         # The member's state is a valid single agent's state, loadable by a fresh agent.
         fresh = make_agents(algo, [MEMBERS[i]], *sets)[0]
         fresh.load_state_dict(m)
@@ -125,7 +134,9 @@ def test_population_acts_as_each_agent():
             np.testing.assert_allclose(actions[i, e], agent.policy(obs[i, e]), atol=1e-6)
 
 
-@pytest.mark.parametrize("algo,sets", [("td3", []), ("td3-3c", ["target_critics=2"])])
+@pytest.mark.parametrize(
+    "algo,sets", [("td3", []), ("td3-3c", ["target_critics=2"]), ("td3", TD7_PARTS)]
+)
 def test_compiled_population_update_equals_eager(algo, sets):
     """fp32+compile computes the population update of fp32 eager (critic and full stage)."""
     pytest.importorskip("torch._inductor")
@@ -136,10 +147,15 @@ def test_compiled_population_update_equals_eager(algo, sets):
     eager = PopulationAgent(make_agents(algo, MEMBERS, *sets))
     compiled = PopulationAgent(make_agents(algo, MEMBERS, *sets, mode=("fp32", True)))
     assert compiled.compiled
-    for u in range(2):
+    for u in range(4 if "lap=true" in sets else 2):
         b = stack(batches(len(MEMBERS), seed=u))
         eager.update(b)
         compiled.update(b)
+        if eager.priorities is not None:
+            assert torch.allclose(eager.priorities, compiled.priorities, atol=1e-5)
+    if eager.value_clip is not None:
+        for x, y in zip(eager.value_clip, compiled.value_clip, strict=True):
+            assert torch.allclose(x, y, atol=1e-5)
     for name, net in eager.networks().items():
         other = compiled.networks()[name]
         for (key, t), u in zip(net.state_dict().items(), other.state_dict().values(), strict=True):
