@@ -101,6 +101,25 @@ def test_sampling_across_blocks_has_the_exact_distribution():
     assert torch.allclose(fb, wb, atol=0.005)
 
 
+def test_block_sums_kept_are_those_computed_afresh():
+    # Written in any order (adds past the capacity, updates with repeats), every block's
+    # sum is the sum of its priorities, bit for bit as a fresh buffer loaded from the
+    # state computes it: what makes a resumed run sample as the uninterrupted one.
+    g = torch.Generator().manual_seed(3)
+    buf = ReplayBuffer(5 * BLOCK + 9, 2, 1, CPU, 0, prioritized=True)
+    for step in range(8 * BLOCK):
+        buf.add([0.0, 0.0], [0.0], 0.0, [0.0, 0.0], False)
+        if step % 7 == 0 and step > BLOCK:
+            buf.sample(16)
+            buf.update_priority(buf.indices, torch.rand(16, generator=g) * 3 + 1)
+    buf.sample(1)
+    blocks = buf._blocks.view(-1, BLOCK)
+    assert torch.equal(buf._sums, blocks.sum(dim=1))
+    fresh = ReplayBuffer(5 * BLOCK + 9, 2, 1, CPU, 0, prioritized=True)
+    fresh.load_state_dict(buf.state_dict())
+    assert torch.equal(fresh._sums, buf._sums)
+
+
 def test_uniform_sampling_is_todays_stream_when_lap_is_off():
     buf = ReplayBuffer(50, 2, 1, CPU, 5)
     for i in range(50):

@@ -385,12 +385,13 @@ def test_runs_that_did_not_train_together_are_not_rolled_back(reference, tmp_pat
     assert sorted(p.name for p in fresh.iterdir()) == ["config.json"]
 
 
-def test_bf16_population_update_is_each_agents_bf16_update():
+@pytest.mark.parametrize("sets", [[], TD7_PARTS], ids=["td3", "td7-parts"])
+def test_bf16_population_update_is_each_agents_bf16_update(sets):
     """In bf16 the population computes each agent's bf16 update (same casts, same order of
     the batched products' members), up to rounding of the stacked products."""
-    solo = make_agents("td3", MEMBERS, mode=("bf16", False))
-    pop = PopulationAgent(make_agents("td3", MEMBERS, mode=("bf16", False)))
-    for u in range(2):
+    solo = make_agents("td3", MEMBERS, *sets, mode=("bf16", False))
+    pop = PopulationAgent(make_agents("td3", MEMBERS, *sets, mode=("bf16", False)))
+    for u in range(4 if sets else 2):
         bs = batches(len(MEMBERS), seed=u)
         for agent, b in zip(solo, bs, strict=True):
             agent.update(b)
@@ -402,6 +403,10 @@ def test_bf16_population_update_is_each_agents_bf16_update():
             for key, t in a[name].items():
                 assert torch.allclose(m[name][key], t, atol=1e-4), (i, name, key)
         assert torch.allclose(m["stats"]["sums"], a["stats"]["sums"], rtol=1e-3)
+        for key, t in a.get("value_clip", {}).items():
+            assert torch.allclose(m["value_clip"][key], t, atol=1e-3), key
+        if pop.priorities is not None:
+            assert torch.allclose(pop.priorities[i], alone.priorities, rtol=1e-3)
 
 
 def test_a_config_naming_a_module_needs_the_users_env(tmp_path, capsys):

@@ -14,8 +14,8 @@ from td3lab.checks import check_generator, is_count, need
 FIELDS = Batch._fields  # one row of the buffer: what a batch holds
 # LAP's sampling draws a block of this many priorities in proportion to the block's sum,
 # then a transition in the block in proportion to its priority: p_i / Σp either way, at
-# the cost of sums over blocks and a cumsum of B blocks, not a cumsum of the whole buffer
-# (about √(capacity / B) minimises their sum; docs/td7.md has the measurements).
+# the cost of a cumsum of the block sums (kept) and of B blocks, not a cumsum of the whole
+# buffer (about √(capacity / B) minimises their sum; docs/td7.md has the measurements).
 BLOCK = 64
 
 
@@ -57,6 +57,10 @@ class ReplayBuffer:
             self._blocks = torch.zeros(blocks * BLOCK, dtype=torch.float32, device=device)
             self.priority = self._blocks[:capacity]
             self.max_priority = torch.ones((), dtype=torch.float32, device=device)
+            # Each block's sum, recomputed from its priorities whenever one changes (the
+            # blocks `add` wrote to since the last batch wait in `_dirty`).
+            self._sums = torch.zeros(blocks, dtype=torch.float32, device=device)
+            self._dirty: set[int] = set()
         # On the CPU, NumPy views of the same memory: `add` writes a row without making a
         # tensor per field. The tensors stay the buffer; they are never replaced (a
         # checkpoint is loaded into them in place).
@@ -81,6 +85,7 @@ class ReplayBuffer:
             o[i], a[i], r[i], n[i], t[i] = obs, action, reward, next_obs, terminated
             if self.prioritized:
                 self.priority[i] = self.max_priority
+                self._dirty.add(i // BLOCK)
             self.pos = (i + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
             return
@@ -91,6 +96,7 @@ class ReplayBuffer:
         self.terminated[i] = float(terminated)
         if self.prioritized:
             self.priority[i] = self.max_priority
+            self._dirty.add(i // BLOCK)
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -112,19 +118,27 @@ class ReplayBuffer:
         Σp, then i in it with probability p_i over the block's sum (two uniform draws per
         index from the buffer's generator). Each level is the reference's cumsum and
         searchsorted (the first cumulative sum ≥ u·total), over the filled blocks."""
-        blocks = self._blocks[: -(-self.size // BLOCK) * BLOCK].view(-1, BLOCK)
+        if self._dirty:
+            self._resum(torch.tensor(sorted(self._dirty), device=self.device))
+            self._dirty.clear()
         u = torch.rand((2, batch_size), device=self.device, generator=self.generator)
-        sums = torch.cumsum(blocks.sum(dim=1), 0)
+        sums = torch.cumsum(self._sums[: -(-self.size // BLOCK)], 0)
         block = torch.searchsorted(sums, u[0] * sums[-1])
-        rows = torch.cumsum(blocks.index_select(0, block), 1)
+        rows = torch.cumsum(self._blocks.view(-1, BLOCK).index_select(0, block), 1)
         within = torch.searchsorted(rows, (u[1] * rows[:, -1]).unsqueeze(1)).squeeze(1)
         return block * BLOCK + within
+
+    def _resum(self, blocks: torch.Tensor) -> None:
+        """The sums of `blocks` (indices), from their priorities: the one way a block's sum
+        is computed, so that it never depends on the order of the writes (or a resume)."""
+        self._sums[blocks] = self._blocks.view(-1, BLOCK).index_select(0, blocks).sum(dim=1)
 
     def update_priority(self, indices: torch.Tensor, priority: torch.Tensor) -> None:
         """LAP: the sampled transitions' new priorities; the max priority (what new
         transitions get) rises to their max. A repeated index keeps one of its values."""
         priority = priority.detach().to(self.priority.dtype)
         self.priority[indices] = priority
+        self._resum(torch.unique(indices // BLOCK))
         torch.maximum(self.max_priority, priority.max(), out=self.max_priority)
 
     def reset_max_priority(self) -> None:
@@ -257,6 +271,8 @@ class ReplayBuffer:
             self.priority.zero_()
             self.priority[:n] = state["priority"].to(self.device)
             self.max_priority.copy_(state["max_priority"])
+            self._resum(torch.arange(self._sums.shape[0], device=self.device))
+            self._dirty.clear()
         self.size, self.pos = n, pos
         self.generator.set_state(generator)
 
