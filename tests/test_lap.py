@@ -228,3 +228,43 @@ def test_the_loop_samples_each_batch_after_the_last_priorities(tmp_path, monkeyp
     assert len(resets) == 2 and all(events[i - 1] == "update" for i in resets)
     p = t.buffer.priority[: t.buffer.size]
     assert (p >= 1.0).all() and (p > 1.0).any()
+
+
+def test_a_population_writes_row_k_of_its_priorities_into_member_ks_buffer(tmp_path):
+    from td3lab.train.member import Member
+    from td3lab.train.population import Population
+
+    cfg = resolve(
+        algo="td3",
+        env_id="Pendulum-v1",
+        total_steps=230,
+        sets=[
+            "network.hidden=[16,16]",
+            "learning_starts=200",
+            "batch_size=16",
+            "buffer_size=1000",
+            "log_every=10",
+            "eval_episodes=0",
+            "compile=false",
+            "lap=true",
+        ],
+    )
+    members = [
+        Member(dataclasses.replace(cfg, seed=s), tmp_path / f"m{s}", progress=False) for s in (0, 1)
+    ]
+    pop = Population(members, progress=False)
+    written = []
+    for i, m in enumerate(members):
+        write = m.write_priorities
+
+        def record(p, target_updated, i=i, write=write, m=m):
+            assert torch.equal(p, pop.population.priorities[i])
+            written.append((i, m.buffer.indices.clone(), p.clone()))
+            write(p, target_updated)
+
+        m.write_priorities = record
+    pop.run()
+    assert [i for i, *_ in written] == [0, 1] * 31
+    for i, idx, p in written[-2:]:
+        assert torch.equal(members[i].buffer.priority[idx], p) or len(set(idx.tolist())) < 16
+    assert not torch.equal(written[-1][2], written[-2][2])

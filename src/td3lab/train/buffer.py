@@ -138,7 +138,7 @@ class ReplayBuffer:
         transitions get) rises to their max. A repeated index keeps one of its values."""
         priority = priority.detach().to(self.priority.dtype)
         self.priority[indices] = priority
-        self._resum(torch.unique(indices // BLOCK))
+        self._resum(indices // BLOCK)  # a block twice: the same sum twice (no unique: no sync)
         torch.maximum(self.max_priority, priority.max(), out=self.max_priority)
 
     def reset_max_priority(self) -> None:
