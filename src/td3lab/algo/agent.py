@@ -10,6 +10,7 @@ bf16 where the device multiplies bfloat16 natively) and `compile`.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -74,6 +75,15 @@ class TD3Agent:
         # fp32 or bf16
         self.precision = fast.resolve_precision(precision or cfg.precision, self.device)
         self._act = build.acting(self.actor, cfg.network, self.device)
+        # TD7's kept policy (policy checkpoints): copies of the modules the agent acts with,
+        # which `keep_policy` overwrites in place and evaluation acts with.
+        self.kept: dict[str, nn.Module] = {}
+        if cfg.policy_checkpoints:
+            self.kept = {name: copy.deepcopy(m) for name, m in self.policy_modules().items()}
+        self.network_names = NETWORKS + tuple(f"kept_{name}" for name in self.kept)
+        self._act_kept = (
+            build.acting(self.kept["actor"], cfg.network, self.device) if self.kept else None
+        )
         self._compiled = build.compiled(cfg.compile if compile is None else compile, self.device)
         self._minimize_critics = fast.backward_in_forward_dtypes(
             td3.minimize_with(self.critic_optimizer), self.precision
@@ -101,6 +111,29 @@ class TD3Agent:
         """Deterministic action μ(s) for one observation, as a NumPy array: what acting in an
         environment asks for (through NumPy on a CPU)."""
         return self._act(obs)
+
+    def policy_modules(self) -> dict[str, nn.Module]:
+        """The modules the agent acts with: what the kept policy is a copy of."""
+        return {"actor": self.actor}
+
+    @torch.no_grad()
+    def keep_policy(self) -> None:
+        """Keep the current policy: the acting modules copied, in place, into the kept ones."""
+        for name, module in self.policy_modules().items():
+            kept = self.kept[name]
+            for mine, theirs in zip(kept.state_dict().values(), module.state_dict().values(),
+                                    strict=True):  # fmt: skip
+                mine.copy_(theirs)
+
+    def eval_modules(self) -> dict[str, nn.Module]:
+        """The modules evaluation acts with, by their acting names: the kept policy's with
+        policy checkpoints, else the acting modules themselves."""
+        return dict(self.kept) if self.kept else self.policy_modules()
+
+    def eval_policy(self, obs: np.ndarray) -> np.ndarray:
+        """μ(s) of the evaluated policy, for one observation: the kept policy's with policy
+        checkpoints, else `policy`'s."""
+        return self._act_kept(obs) if self._act_kept is not None else self._act(obs)
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -196,7 +229,9 @@ class TD3Agent:
         return torch.zeros(n, dtype=torch.bool, device=self.device).index_fill_(0, drawn, True)
 
     def networks(self) -> dict[str, nn.Module]:
-        return {name: getattr(self, name) for name in NETWORKS}
+        """Every network of the agent's state, the kept policy's as `kept_NAME`."""
+        nets = {name: getattr(self, name) for name in NETWORKS}
+        return nets | {f"kept_{name}": m for name, m in self.kept.items()}
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
@@ -215,14 +250,16 @@ class TD3Agent:
     def check_state_dict(
         self,
         state: Any,
-        networks: tuple[str, ...] = NETWORKS,
+        networks: tuple[str, ...] | None = None,
         updates: int | None = None,
     ) -> None:
         """`state` against this agent: names, shapes, dtypes, finite values, plain Adam with
         this config's settings, generator states it can take, counters that agree with each
         other and, given `updates`, with the loop's. A StateError names the first value
-        that is wrong. `networks` alone: a policy file's (no optimizers or counters)."""
-        whole = networks == NETWORKS
+        that is wrong. `networks` alone: a policy file's (no optimizers or counters); None:
+        every network (`network_names`, the kept policy's included)."""
+        networks = self.network_names if networks is None else networks
+        whole = networks == self.network_names
         expected = set(networks) | (
             {*OPTIMIZERS, "generator", "updates", "actor_updates", "stats"} if whole else set()
         )
@@ -231,8 +268,9 @@ class TD3Agent:
         need(isinstance(state, dict), "no agent state")
         wrong = sorted(set(state) ^ expected)
         need(not wrong, f"agent state has the parts {wrong} wrong")
+        modules = self.networks()
         for name in networks:
-            check_module(getattr(self, name), state[name], name)
+            check_module(modules[name], state[name], name)
         if whole:
             expected_updates, updates = updates, state["updates"]
             actor_updates = state["actor_updates"]
@@ -261,15 +299,17 @@ class TD3Agent:
     def load_state_dict(
         self,
         state: dict[str, Any],
-        networks: tuple[str, ...] = NETWORKS,
+        networks: tuple[str, ...] | None = None,
         check: bool = True,
     ) -> None:
         """Load `state`, checked first (`check_state_dict`) unless the caller has."""
+        networks = self.network_names if networks is None else networks
         if check:
             self.check_state_dict(state, networks)
-        whole = networks == NETWORKS
+        whole = networks == self.network_names
+        modules = self.networks()
         for name in networks:
-            getattr(self, name).load_state_dict(state[name])
+            modules[name].load_state_dict(state[name])
         if whole:
             for name in OPTIMIZERS:
                 load_optimizer(getattr(self, name), state[name])

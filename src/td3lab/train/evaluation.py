@@ -38,7 +38,8 @@ class EvalResult:
 
 def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> EvalResult:
     """One deterministic episode per seed, with no exploration noise, each in a fresh
-    environment (see `envs.episode_env`)."""
+    environment (see `envs.episode_env`), by the agent's evaluated policy (`eval_policy`:
+    the kept policy with policy checkpoints); the critics are the current ones."""
     returns, lengths, q1s, qmins, discounted, cut = [], [], [], [], [], []
     for seed in seeds:
         env, obs = episode_env(env_id, seed)
@@ -46,7 +47,7 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         total, disc, weight, length = 0.0, 0.0, 1.0, 0
         first = True
         while True:
-            action = agent.policy(obs)
+            action = agent.eval_policy(obs)
             if first and not agent.has_critics:
                 q1s.append(float("nan"))
                 qmins.append(float("nan"))

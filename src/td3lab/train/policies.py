@@ -24,9 +24,11 @@ POLICY_NETWORKS = ("actor", "critics")
 
 
 def save_policy(path: Path, agent: TD3Agent, cfg: Config, info: dict[str, Any]) -> None:
-    """The online actor and critics alone, where a checkpoint holds them (`agent/...`):
-    what `eval` and `record` need."""
-    networks = {k: dict(getattr(agent, k).state_dict()) for k in POLICY_NETWORKS}
+    """The evaluated policy and the online critics alone, where a checkpoint holds the
+    actor and critics (`agent/...`): what `eval` and `record` need. With policy
+    checkpoints the policy is the kept one (`TD3Agent.eval_modules`), saved as `actor`."""
+    modules = {"critics": agent.critics, **agent.eval_modules()}
+    networks = {k: dict(modules[k].state_dict()) for k in POLICY_NETWORKS}
     ckpt.write_state(path, ckpt.POLICY_FORMAT, cfg, {"agent": networks}, info=info)
 
 
@@ -66,6 +68,8 @@ def load_agent(
     path: Path, device: torch.device | None = None, env_id: str | None = None
 ) -> tuple[Config, TD3Agent, ckpt.Loaded]:
     """A TD3Agent with the actor and critics of a checkpoint, best-policy or exported file.
+    With policy checkpoints the actor is the kept policy (a checkpoint's `kept_actor`, a
+    best policy's `actor`), and the agent keeps it, so that it acts and evaluates with it.
 
     `env_id` is the id the user gave on the command line, if any: the only way a file's
     `module:Env` id is made (see `envs.env_id_from_file`)."""
@@ -86,7 +90,12 @@ def load_agent(
     try:
         if not isinstance(state, dict):
             raise StateError("it holds no agent")
-        agent.load_state_dict({k: state.get(k) for k in POLICY_NETWORKS}, POLICY_NETWORKS)
+        source = dict(state)
+        if cfg.policy_checkpoints and ckpt.header_format(Path(path)) == ckpt.FORMAT:
+            source |= {name: state.get(f"kept_{name}") for name in agent.policy_modules()}
+        agent.load_state_dict({k: source.get(k) for k in POLICY_NETWORKS}, POLICY_NETWORKS)
+        if cfg.policy_checkpoints:
+            agent.keep_policy()
     except StateError as e:
         raise UsageError(f"{path}: {e}") from None
     return cfg, agent, loaded

@@ -171,7 +171,7 @@ def _film_episode(
     total, t, complete = 0.0, 0, False
     sink.add(env.render(), f"{label}   step 0   return 0.0")
     while True:
-        action = agent.policy(obs)
+        action = agent.eval_policy(obs)
         obs, reward, terminated, truncated, _ = env.step(scale(action))
         total += float(reward)
         t += 1

@@ -87,6 +87,8 @@ def write_status(
             "resumed_from_step": resumed_from,
             "population": population,
             "diverged_at_step": diverged_at,
+            # What evaluations, best.safetensors, eval and export act with.
+            "evaluated_policy": "kept" if cfg.policy_checkpoints else "current",
         },
     )
 
