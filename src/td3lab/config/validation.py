@@ -187,7 +187,7 @@ def _network_rules(cfg: Config) -> list[Rule]:
 
 
 # TD7's parts that this td3lab does not compute yet: refused, never silently ignored.
-NOT_YET = ("sale", "policy_checkpoints")
+NOT_YET = ("sale",)
 
 
 def _td7_rules(cfg: Config) -> list[Rule]:
@@ -207,6 +207,10 @@ def _td7_rules(cfg: Config) -> list[Rule]:
         (cfg.lap_alpha >= 0, "lap_alpha must be >= 0"),
         (cfg.lap_min_priority > 0, "lap_min_priority must be positive"),
         (cfg.target_update_every >= 0, "target_update_every must be >= 0"),
+        (
+            not cfg.policy_checkpoints or cfg.train_freq == 1,
+            "policy_checkpoints trains one update per step at episode ends: train_freq must be 1",
+        ),
         (cfg.checkpoint_episodes >= 1, "checkpoint_episodes must be at least 1"),
         (cfg.checkpoint_episodes_late >= 1, "checkpoint_episodes_late must be at least 1"),
         (cfg.checkpoint_switch_updates >= 0, "checkpoint_switch_updates must be >= 0"),

@@ -34,12 +34,19 @@ class Exploration:
         self.act_dim = act_dim
         self.rng = np.random.default_rng([cfg.seed, 3])
 
-    def sigma(self, step: int) -> float:
+    def sigma(self, step: int, started: bool | None = None) -> float:
+        """σ at `step`; `started`: whether learning has started, where that does not
+        follow from the step (with policy checkpoints it starts at an episode end)."""
+        if started is False:
+            return 0.0
         return exploration_sigma(self.cfg, step)
 
-    def action(self, step: int, policy: Callable[[], np.ndarray]) -> np.ndarray:
-        """The action to take at `step`; `policy` gives μ(s), asked only once learning starts."""
-        if step < self.cfg.learning_starts:
+    def action(
+        self, step: int, policy: Callable[[], np.ndarray], started: bool | None = None
+    ) -> np.ndarray:
+        """The action to take at `step`; `policy` gives μ(s), asked only once learning starts
+        (at `learning_starts`, or where `started` says)."""
+        if not (step >= self.cfg.learning_starts if started is None else started):
             return self.rng.uniform(-1.0, 1.0, self.act_dim)
         action = policy() + self.rng.normal(0.0, self.sigma(step), self.act_dim)
         return np.clip(action, -1.0, 1.0)

@@ -85,12 +85,15 @@ class Loop:
                 if self._checkpoint_due(self.step):
                     self.save_checkpoints()
 
-                self._collect(bar)
+                ended = self._collect(bar)
 
                 # Learn: one update per environment step once past the random phase
-                # (with train_freq K > 1: K updates back to back every K steps).
+                # (with train_freq K > 1: K updates back to back every K steps); with
+                # policy checkpoints, at episode ends (`_train_at_episode_end`).
                 step = self.step
-                if step >= cfg.learning_starts and step % cfg.train_freq == 0:
+                if cfg.policy_checkpoints:
+                    self._train_at_episode_end(ended[0])
+                elif step >= cfg.learning_starts and step % cfg.train_freq == 0:
                     if cfg.lap:  # each batch sampled after the last update's priorities
                         for _ in range(cfg.train_freq):
                             self._update(step, self._sample())
@@ -149,8 +152,9 @@ class Loop:
         if self.population is None:
             bar.set_postfix_str(self.members[0].counters.postfix(), refresh=False)
 
-    def _collect(self, bar: tqdm) -> None:
-        """One environment step of every member; μ(s) of all K computed at once if asked."""
+    def _collect(self, bar: tqdm) -> list[tuple[int, float] | None]:
+        """One environment step of every member; μ(s) of all K computed at once if asked.
+        Each member's ended episode's (length, return), None where none ended."""
         members = self.members
         actions: list[np.ndarray] = []
 
@@ -159,11 +163,29 @@ class Loop:
                 actions.append(self._act())
             return actions[0][i]
 
-        ended: list[bool] = []
+        ended: list[tuple[int, float] | None] = []
         self._each(lambda i, m: ended.append(m.collect(lambda: mu(i))))
         if any(ended):  # an episode ended
             self._postfix(bar)
         bar.update(len(members))
+        return ended
+
+    def _train_at_episode_end(self, ended: tuple[int, float] | None) -> None:
+        """TD7's policy checkpoints (a single run): at an episode's end, its assessment
+        (`Assessment.end_episode`) says whether to keep the policy and how many updates to
+        run now, one per step collected since the last training. Training starts at the
+        first episode end past `learning_starts` (that episode is not assessed)."""
+        (m,) = self.members
+        assessment = m.assessment
+        if ended is None:
+            return
+        if not assessment.training_started:
+            if self.step > self.cfg.learning_starts:
+                assessment.start(self.step)
+            return
+        for _ in range(assessment.end_episode(*ended, m.agent.keep_policy)):
+            assessment.before_update(m.agent.updates)
+            self._update(self.step, self._sample())
 
     def _act(self) -> list[np.ndarray] | np.ndarray:
         """μ(s) of every member: its own agent's for a single run, else all K at once."""

@@ -28,6 +28,7 @@ from td3lab.runfolder import checkpoint as ckpt
 from td3lab.runfolder import layout
 from td3lab.runfolder.files import CsvLog, TensorBoard
 from td3lab.train import resume, runinfo
+from td3lab.train.assessment import Assessment
 from td3lab.train.buffer import ReplayBuffer
 from td3lab.train.divergence import check_action, check_row, check_state
 from td3lab.train.envs import (
@@ -75,6 +76,8 @@ class Member:
             cfg.buffer_size, obs_dim, act_dim, self.device, cfg.seed + 2, prioritized=cfg.lap
         )
         self.exploration = Exploration(cfg, act_dim)
+        # TD7's policy checkpoints: when to keep the policy, and when to train.
+        self.assessment = Assessment(cfg) if cfg.policy_checkpoints else None
         self.counters = Counters()
         self.episode = Episode(obs_dim, act_dim)
         self.resumed_from: int | None = None
@@ -125,13 +128,14 @@ class Member:
         self.write_status("diverged", reason=message, diverged_at=error.step)
         return Diverged(message, error.step)
 
-    def collect(self, policy: Callable[[], np.ndarray]) -> bool:
-        """One environment step, stored; the episode's row when it ends (then True).
-        `policy` gives μ(s) of `obs` (the loop computes it: the agent's own, or a
-        population's for all its agents at once)."""
+    def collect(self, policy: Callable[[], np.ndarray]) -> tuple[int, float] | None:
+        """One environment step, stored; the episode's row when it ends, and then its
+        length and return (else None). `policy` gives μ(s) of `obs` (the loop computes it:
+        the agent's own, or a population's for all its agents at once)."""
         counters, episode = self.counters, self.episode
         # Act: uniform random actions until learning starts, then μ(s) + Gaussian noise.
-        action = self.exploration.action(counters.step, policy)
+        started = self.assessment.training_started if self.assessment is not None else None
+        action = self.exploration.action(counters.step, policy, started)
         check_action(action, counters.step + 1)  # before the environment or buffer sees it
         next_obs, reward, terminated, truncated, _ = self.env.step(self.scale(action))
         self.buffer.add(episode.obs, action, reward, next_obs, terminated)
@@ -145,7 +149,7 @@ class Member:
                 "episode": counters.episode,
                 "return": episode.ret,
                 "length": len(episode.actions),
-                "exploration_sigma": self.exploration.sigma(counters.step - 1),
+                "exploration_sigma": self.exploration.sigma(counters.step - 1, started),
                 "wall_time": self.wall_time(),
             }
             check_row(row, counters.step)
@@ -153,9 +157,10 @@ class Member:
             self.tb.scalars("episode", row, counters.step)
             counters.last_return = episode.ret
             counters.episode += 1
+            ended = (len(episode.actions), episode.ret)
             self._begin_episode()
-            return True
-        return False
+            return ended
+        return None
 
     def sample(self, size: int) -> Batch:
         """A batch of `size` from this run's buffer, with its own generator."""
@@ -287,7 +292,9 @@ class Member:
 
     # ---------------------------------------------------------------- checkpoints
     def _parts(self) -> Parts:
-        return Parts(self.counters, self.episode, self.agent, self.buffer, self.exploration)
+        return Parts(
+            self.counters, self.episode, self.agent, self.buffer, self.exploration, self.assessment
+        )
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue as if never stopped, part by part."""

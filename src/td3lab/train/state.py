@@ -21,10 +21,17 @@ from td3lab.checks import check_generator, is_count, is_finite, need
 from td3lab.config import Config
 from td3lab.errors import StateError
 from td3lab.runfolder import layout
+from td3lab.train.assessment import Assessment
 from td3lab.train.buffer import ReplayBuffer
 from td3lab.train.exploration import Exploration
 
 PARTS = {"loop", "episode", "agent", "buffer", "exploration", "rng"}
+
+
+def parts(cfg: Config) -> set[str]:
+    """The parts of a checkpoint of `cfg`: `PARTS`, and TD7's policy assessment with
+    policy checkpoints."""
+    return PARTS | {"assessment"} if cfg.policy_checkpoints else PARTS
 
 
 @dataclass
@@ -52,8 +59,9 @@ class Counters:
             "csv_rows": dict(self.csv_rows),
         }
 
-    def check_state_dict(self, state: Any, cfg: Config) -> None:
-        """The counters against the config's schedule and against each other."""
+    def check_state_dict(self, state: Any, cfg: Config, updates: int | None = None) -> None:
+        """The counters against the config's schedule and against each other; `updates`:
+        the updates made, where they do not follow from the step (`expected_counts`)."""
         keys = {"step", "episode", "evaluations", "best_eval", "last_return", "last_eval",
                 "wall_time", "csv_rows"}  # fmt: skip
         need(
@@ -67,7 +75,7 @@ class Counters:
         )
         episode = state["episode"]
         need(is_count(episode, 0, step), f"episode {episode!r} is impossible")
-        counts = expected_counts(cfg, step)
+        counts = expected_counts(cfg, step, updates)
         evaluations = state["evaluations"]
         need(
             is_count(evaluations) and evaluations == counts["evaluations"],
@@ -225,11 +233,14 @@ def load_global_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
 
 
-def expected_counts(cfg: Config, step: int) -> dict[str, int]:
-    """What a run's counters are after `step` steps: the loop's schedule, counted."""
-    first = max(cfg.learning_starts, 1)  # the first step whose update may run
-    rounds = step // cfg.train_freq - (first - 1) // cfg.train_freq if step >= first else 0
-    updates = rounds * cfg.train_freq
+def expected_counts(cfg: Config, step: int, updates: int | None = None) -> dict[str, int]:
+    """What a run's counters are after `step` steps: the loop's schedule, counted.
+    `updates`: the updates made, where they do not follow from the step (with policy
+    checkpoints, `Assessment.check_state_dict` gives them)."""
+    if updates is None:
+        first = max(cfg.learning_starts, 1)  # the first step whose update may run
+        rounds = step // cfg.train_freq - (first - 1) // cfg.train_freq if step >= first else 0
+        updates = rounds * cfg.train_freq
     evaluations = 0
     if cfg.eval_episodes > 0:
         evaluations = step // cfg.eval_every
@@ -252,9 +263,11 @@ class Parts:
     agent: TD3Agent
     buffer: ReplayBuffer
     exploration: Exploration
+    assessment: Assessment | None = None  # TD7's, with policy checkpoints
 
     def state_dict(self, wall_time: float, csv_rows: dict[str, int]) -> dict[str, Any]:
         """Everything needed to continue as if never stopped, part by part."""
+        extra = {} if self.assessment is None else {"assessment": self.assessment.state_dict()}
         return {
             "loop": {
                 **self.counters.state_dict(),
@@ -266,6 +279,7 @@ class Parts:
             "buffer": self.buffer.state_dict(),
             "exploration": self.exploration.state_dict(),
             "rng": global_rng_state(),
+            **extra,
         }
 
     def check_state_dict(
@@ -278,13 +292,28 @@ class Parts:
         """Every part checks its own state, against what the loop's schedule says its
         counters are at the checkpoint's step (`expected_counts`). `bounds`: the
         observation space's; `episode_start`: the step at which the episode in progress
-        of a checkpoint that saw that many episodes end began."""
+        of a checkpoint that saw that many episodes end began. With policy checkpoints the
+        updates follow from the assessment's state and the episode in progress instead
+        (`Assessment.check_state_dict`), which are checked first."""
         need(isinstance(state, dict), "no checkpoint state")
-        wrong = sorted(set(state) ^ PARTS)
+        wrong = sorted(set(state) ^ parts(cfg))
         need(not wrong, f"checkpoint state has the parts {wrong} wrong")
-        self.counters.check_state_dict(state["loop"], cfg)
+        updates = None
+        if self.assessment is not None:
+            loop = state["loop"]
+            need(
+                isinstance(loop, dict)
+                and is_count(loop.get("step"), 0, cfg.total_steps)
+                and is_count(loop.get("episode"), 0, loop["step"]),
+                "the loop's counters are not td3lab's",
+            )
+            step = loop["step"]
+            self.episode.check_state_dict(state["episode"], step, episode_start(loop["episode"]))
+            length = state["episode"]["actions"].shape[0]
+            updates = self.assessment.check_state_dict(state["assessment"], step, length)
+        self.counters.check_state_dict(state["loop"], cfg, updates)
         step = state["loop"]["step"]
-        counts = expected_counts(cfg, step)
+        counts = expected_counts(cfg, step, updates)
         started = episode_start(state["loop"]["episode"])
         self.episode.check_state_dict(state["episode"], step, started)
         self.agent.check_state_dict(state["agent"], updates=counts["updates"])
@@ -305,5 +334,7 @@ class Parts:
         self.agent.load_state_dict(state["agent"], check=False)
         self.buffer.load_state_dict(state["buffer"], check=False)
         self.exploration.load_state_dict(state["exploration"], check=False)
+        if self.assessment is not None:
+            self.assessment.load_state_dict(state["assessment"])
         load_global_rng_state(state["rng"])
         return obs
