@@ -279,10 +279,19 @@ class PopulationAgent:
                 _move(mine[i], theirs, to_agent)
 
 
+# Why a population refuses TD7's policy checkpoints (docs/td7.md, "Policy checkpoints").
+POLICY_CHECKPOINTS_ALONE = (
+    "policy_checkpoints trains each run alone: its members' episodes end at different "
+    "steps, and each trains exactly then"
+)
+
+
 def _check_agents(agents: Sequence[TD3Agent]) -> None:
     """That `agents` can train as one population."""
     if len(agents) < 2:
         raise ValueError("a population has two agents or more (one trains as a TD3Agent)")
+    if any(a.cfg.policy_checkpoints for a in agents):
+        raise ValueError(POLICY_CHECKPOINTS_ALONE)
     if not can_share([a.cfg for a in agents]):
         raise ValueError("these agents' configs differ in more than per-agent scalars")
     if len({a.updates for a in agents}) != 1:

@@ -44,6 +44,14 @@ def populations(
         if not fresh:
             continue
         cfg = from_dict(fresh[0].config)
+        if cfg.policy_checkpoints and len(fresh) > 1:  # each run trains alone
+            if mode == "on":
+                raise UsageError(
+                    "--population on: policy_checkpoints trains each run alone (its "
+                    "episodes end at different steps); use --population auto or off"
+                )
+            jobs += [[p] for p in fresh]
+            continue
         if mode == "auto" and not population_pays(cfg):
             jobs += [[p] for p in fresh]
             continue
