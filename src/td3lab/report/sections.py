@@ -126,6 +126,7 @@ def _ranking_text(g: Glance) -> str:
             f"Rows are ranked by the mean over seeds of each run's last {EVAL_LAST} "
             "evaluations (deterministic policy): "
             + " > ".join(f"{gm.group.label} {num(ag.mean[0])}" for gm, ag in scored)
+            + _kept_text(g)
             + ". Groups whose intervals overlap are not told apart by these seeds"
             + (
                 "; the probability of improvement below says how often one group's runs "
@@ -141,6 +142,18 @@ def _ranking_text(g: Glance) -> str:
             + ("; `td3` is not in the paper." if g.has_td3 else ".")
         )
     return text
+
+
+def _kept_text(g: Glance) -> str:
+    """Which groups evaluate TD7's kept policy rather than the current actor."""
+    kept = [
+        gm.group.label
+        for gm, _ in g.scored
+        if any(r.config.get("policy_checkpoints") for r in gm.group.runs)
+    ]
+    if not kept:
+        return ""
+    return f" (the kept policy of TD7's policy checkpoints for {', '.join(kept)})"
 
 
 def _standing_text(g: Glance) -> str:
