@@ -251,6 +251,7 @@ def test_resume_mid_assessment_is_exact(tmp_path, monkeypatch):
         ("steps_since_update", 0, "1 episodes of 0 steps"),
         ("eps_since_update", 2, "max_eps 2 with 2 episodes"),
         ("started_at", 300, "steps not trained yet"),
+        ("started_at", 100, "training started at step 100"),  # not past learning_starts
         ("min_return", 1e8, "min_return"),
         ("training_started", 1, "training_started 1"),
     ],

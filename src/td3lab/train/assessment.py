@@ -94,7 +94,8 @@ class Assessment:
         low, best = state["min_return"], state["best_min_return"]
         need(isinstance(started, bool), f"training_started {started!r} is not true or false")
         need(
-            is_count(at, 0, step - episode_length) and (started or at == 0),
+            is_count(at, 0, step - episode_length)
+            and (at > cfg.learning_starts if started else at == 0),
             f"training started at step {at!r}, impossible at step {step}",
         )
         need(
