@@ -86,29 +86,7 @@ class Loop:
                     self.save_checkpoints()
 
                 ended = self._collect(bar)
-
-                # Learn: one update per environment step once past the random phase
-                # (with train_freq K > 1: K updates back to back every K steps); with
-                # policy checkpoints, at episode ends (`_train_at_episode_end`).
-                step = self.step
-                if cfg.policy_checkpoints:
-                    self._train_at_episode_end(ended[0])
-                elif step >= cfg.learning_starts and step % cfg.train_freq == 0:
-                    if cfg.lap:  # each batch sampled after the last update's priorities
-                        for _ in range(cfg.train_freq):
-                            self._update(step, self._sample())
-                    else:
-                        batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
-                        # A critic-only update leaves the actor as it is, so the next step's
-                        # action does not wait for it: collect that step first and run both
-                        # updates back to back. The same run in another order, which
-                        # switches half as often between updates and environment steps
-                        # (docs/speed.md).
-                        if self._can_collect_ahead():
-                            self._collect(bar)
-                            batches.append((self.step, self._sample()))
-                        for at, batch in batches:
-                            self._update(at, batch)
+                self._learn(bar, ended[0])
 
                 if self._eval_due(self.step):
                     self._evaluate()
@@ -131,6 +109,31 @@ class Loop:
             bar.close()
             for m in members:
                 m.close_logs(quiet=True)
+
+    def _learn(self, bar: tqdm, ended: tuple[int, float] | None) -> None:
+        """One update per environment step once past the random phase (with train_freq
+        K > 1: K updates back to back every K steps); with policy checkpoints, at episode
+        ends (`_train_at_episode_end`). `ended`: the lead member's episode that just ended."""
+        cfg, step = self.cfg, self.step
+        if cfg.policy_checkpoints:
+            self._train_at_episode_end(ended)
+            return
+        if step < cfg.learning_starts or step % cfg.train_freq != 0:
+            return
+        if cfg.lap:  # each batch sampled after the last update's priorities
+            for _ in range(cfg.train_freq):
+                self._update(step, self._sample())
+            return
+        batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
+        # A critic-only update leaves the actor as it is, so the next step's action does
+        # not wait for it: collect that step first and run both updates back to back. The
+        # same run in another order, which switches half as often between updates and
+        # environment steps (docs/speed.md).
+        if self._can_collect_ahead():
+            self._collect(bar)
+            batches.append((self.step, self._sample()))
+        for at, batch in batches:
+            self._update(at, batch)
 
     def _progress_bar(self) -> tqdm:
         cfg, k = self.cfg, len(self.members)
