@@ -34,6 +34,18 @@ from td3lab.text import warn_once
 
 NETWORKS = ("actor", "critics", "actor_target", "critics_target")
 OPTIMIZERS = ("actor_optimizer", "critic_optimizer")
+# SALE's encoders (`build.Encoders`) and the trained one's optimizer, with `sale` on.
+SALE_NETWORKS = ("encoder", "fixed_encoder", "fixed_encoder_target")
+SALE_OPTIMIZERS = ("encoder_optimizer",)
+
+
+def network_names(cfg: Config) -> tuple[str, ...]:
+    """The agent's networks under `cfg`, as its state names them."""
+    return NETWORKS + SALE_NETWORKS if cfg.sale else NETWORKS
+
+
+def optimizer_names(cfg: Config) -> tuple[str, ...]:
+    return OPTIMIZERS + SALE_OPTIMIZERS if cfg.sale else OPTIMIZERS
 
 
 class TD3Agent:
@@ -53,8 +65,18 @@ class TD3Agent:
         self.cfg = cfg
         self.device = torch.device(device)
         self.act_dim = act_dim
-        self.nets = build.networks(cfg, obs_dim, act_dim, self.device)
-        self.actor, self.critics, self.actor_target, self.critics_target = self.nets
+        nets = build.networks(cfg, obs_dim, act_dim, self.device)
+        self.actor, self.critics, self.actor_target, self.critics_target = nets
+        self.encoders = build.encoders(cfg, obs_dim, act_dim, self.device)
+        if self.encoders is not None:
+            self.encoder, self.fixed_encoder, self.fixed_encoder_target = self.encoders
+            self.encoder_optimizer = torch.optim.Adam(
+                self.encoder.parameters(), lr=cfg.encoder_lr, fused=True
+            )
+        # What the update and acting call: with SALE, wrappers on the fixed encoders.
+        self.nets = build.update_networks(nets, self.encoders)
+        self.network_names = network_names(cfg)
+        self.optimizer_names = optimizer_names(cfg)
         self.actor_optimizer = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.actor_lr, fused=True
         )
@@ -74,15 +96,19 @@ class TD3Agent:
         self.stats = UpdateStats(self.device)
         # fp32 or bf16
         self.precision = fast.resolve_precision(precision or cfg.precision, self.device)
-        self._act = build.acting(self.actor, cfg.network, self.device)
+        self._act = build.acting(self.actor, cfg.network, self.device, self.acting_encoder)
         # TD7's kept policy (policy checkpoints): copies of the modules the agent acts with,
         # which `keep_policy` overwrites in place and evaluation acts with.
         self.kept: dict[str, nn.Module] = {}
         if cfg.policy_checkpoints:
             self.kept = {name: copy.deepcopy(m) for name, m in self.policy_modules().items()}
-        self.network_names = NETWORKS + tuple(f"kept_{name}" for name in self.kept)
+        self.network_names += tuple(f"kept_{name}" for name in self.kept)
         self._act_kept = (
-            build.acting(self.kept["actor"], cfg.network, self.device) if self.kept else None
+            build.acting(
+                self.kept["actor"], cfg.network, self.device, self.kept.get("fixed_encoder")
+            )
+            if self.kept
+            else None
         )
         self._compiled = build.compiled(cfg.compile if compile is None else compile, self.device)
         self._minimize_critics = fast.backward_in_forward_dtypes(
@@ -91,6 +117,15 @@ class TD3Agent:
         self._minimize_actor = fast.backward_in_forward_dtypes(
             td3.minimize_with(self.actor_optimizer), self.precision
         )
+        if self.encoders is not None:
+            self._minimize_encoder = fast.backward_in_forward_dtypes(
+                td3.minimize_with(self.encoder_optimizer), self.precision
+            )
+
+    @property
+    def acting_encoder(self) -> nn.Module | None:
+        """The encoder the policy acts with: SALE's fixed encoder (None without SALE)."""
+        return None if self.encoders is None else self.encoders.fixed_encoder
 
     @property
     def compiled(self) -> bool:
@@ -104,8 +139,9 @@ class TD3Agent:
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        """Deterministic action μ(s) for a batch of observations `[B, obs_dim]`."""
-        return self.actor(obs)
+        """Deterministic action μ(s) (with SALE μ(s, z_s(s)), the fixed encoder's z_s) for a
+        batch of observations `[B, obs_dim]`."""
+        return self.nets.actor(obs)
 
     def policy(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action μ(s) for one observation, as a NumPy array: what acting in an
@@ -113,8 +149,12 @@ class TD3Agent:
         return self._act(obs)
 
     def policy_modules(self) -> dict[str, nn.Module]:
-        """The modules the agent acts with: what the kept policy is a copy of."""
-        return {"actor": self.actor}
+        """The modules the agent acts with: what the kept policy is a copy of (with SALE the
+        fixed encoder too, as the reference keeps its checkpoint encoder)."""
+        modules: dict[str, nn.Module] = {"actor": self.actor}
+        if self.encoders is not None:
+            modules["fixed_encoder"] = self.encoders.fixed_encoder
+        return modules
 
     @torch.no_grad()
     def keep_policy(self) -> None:
@@ -137,8 +177,9 @@ class TD3Agent:
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """Every critic's estimate, `[N, B]`, with batch norm in eval mode."""
-        return self.critics(obs, act)
+        """Every critic's estimate, `[N, B]`, with batch norm in eval mode (with SALE, on
+        the fixed encoder's embeddings)."""
+        return self.nets.critics(obs, act)
 
     def actor_update_due(self) -> bool:
         """Whether the next update trains the actor and the targets (every policy_delay-th)."""
@@ -174,9 +215,12 @@ class TD3Agent:
         """Everything a target update does, after the update that it follows: the one place
         for it. With `target_update_every` the targets' soft update (rate τ; τ = 1 copies)
         is made here; without, it is already made inside the actor update (the same graph).
-        Then TD7's value clipping range becomes the running max and min of the targets."""
+        Then SALE's encoder refresh (`refresh_encoders`), and TD7's value clipping range
+        becomes the running max and min of the targets."""
         if self.cfg.target_update_every > 0:
             td3.update_targets(self.nets, self.cfg)
+        if self.encoders is not None:
+            refresh_encoders(self.encoders)
         if self.value_clip is not None:
             self.value_clip.refresh()
 
@@ -185,6 +229,8 @@ class TD3Agent:
     ) -> torch.Tensor | None:
         sums = self.stats.sums
         with fast.autocast(self.precision, self.device):
+            if self.encoders is not None:
+                td3.update_encoder(self.encoder, batch, self._minimize_encoder)
             stats, priorities = td3.update_critics(
                 self.nets, self.cfg, batch, noise, self._minimize_critics, members,
                 self.value_clip,
@@ -205,10 +251,13 @@ class TD3Agent:
         compiled, sums = self._compiled, self.stats.sums
         critic_adam = fast.adam_state(self.critic_optimizer)
         args = (self.nets, self.cfg, self.precision, batch, noise, members, critic_adam)
+        sale = None
+        if self.encoders is not None:
+            sale = (self.encoder, fast.adam_state(self.encoder_optimizer))
         if full:
             actor_adam = fast.adam_state(self.actor_optimizer)
-            return compiled.full(*args, actor_adam, sums, None, self.value_clip)
-        return compiled.critic(*args, sums, self.value_clip)
+            return compiled.full(*args, actor_adam, sums, None, self.value_clip, sale)
+        return compiled.critic(*args, sums, self.value_clip, sale)
 
     def smoothing_noise(self, batch_size: int) -> torch.Tensor | None:
         """Standard normal draws for the target smoothing, drawn eagerly from the agent's
@@ -230,7 +279,7 @@ class TD3Agent:
 
     def networks(self) -> dict[str, nn.Module]:
         """Every network of the agent's state, the kept policy's as `kept_NAME`."""
-        nets = {name: getattr(self, name) for name in NETWORKS}
+        nets = {name: getattr(self, name) for name in network_names(self.cfg)}
         return nets | {f"kept_{name}": m for name, m in self.kept.items()}
 
     # ---------------------------------------------------------------- state
@@ -239,7 +288,7 @@ class TD3Agent:
         clip = {} if self.value_clip is None else {"value_clip": value_clip_state(self.value_clip)}
         return {
             **{name: dict(net.state_dict()) for name, net in self.networks().items()},
-            **{name: optimizer_state(getattr(self, name)) for name in OPTIMIZERS},
+            **{name: optimizer_state(getattr(self, name)) for name in self.optimizer_names},
             "generator": self.generator.get_state(),
             "updates": self.updates,
             "actor_updates": self.actor_updates,
@@ -261,7 +310,9 @@ class TD3Agent:
         networks = self.network_names if networks is None else networks
         whole = networks == self.network_names
         expected = set(networks) | (
-            {*OPTIMIZERS, "generator", "updates", "actor_updates", "stats"} if whole else set()
+            {*self.optimizer_names, "generator", "updates", "actor_updates", "stats"}
+            if whole
+            else set()
         )
         if whole and self.value_clip is not None:
             expected.add("value_clip")
@@ -285,11 +336,15 @@ class TD3Agent:
                 f" after {updates} updates",
             )
             check_generator(state["generator"], self.generator, "agent generator")
-            # One optimizer step per critic update; per actor update for the actor's.
-            for name, steps in (
-                ("actor_optimizer", actor_updates),
-                ("critic_optimizer", updates),
-            ):
+            # One optimizer step per critic update (and the encoder's, with SALE); per actor
+            # update for the actor's.
+            steps_of = {
+                "actor_optimizer": actor_updates,
+                "critic_optimizer": updates,
+                "encoder_optimizer": updates,
+            }
+            for name in self.optimizer_names:
+                steps = steps_of[name]
                 check_optimizer(getattr(self, name), state[name], name, steps)
             self.stats.check(state["stats"], updates, actor_updates, self.cfg)
             if self.value_clip is not None:
@@ -311,7 +366,7 @@ class TD3Agent:
         for name in networks:
             modules[name].load_state_dict(state[name])
         if whole:
-            for name in OPTIMIZERS:
+            for name in self.optimizer_names:
                 load_optimizer(getattr(self, name), state[name])
             self.generator.set_state(state["generator"])
             self.updates, self.actor_updates = state["updates"], state["actor_updates"]
@@ -332,3 +387,18 @@ def target_updates(cfg: Config, updates: int) -> int:
     """How many target updates `updates` updates have made."""
     every = cfg.target_update_every
     return updates // every if every > 0 else updates // cfg.policy_delay
+
+
+def refresh_encoders(encs: build.Encoders) -> None:
+    """SALE's encoder refresh at a target update, in the reference's order: the fixed target
+    encoder takes the fixed encoder's weights, then the fixed encoder the trained one's. In
+    place: acting's views and the compiled graphs read these tensors."""
+    with torch.no_grad():
+        for t, f, e in zip(
+            encs.fixed_encoder_target.parameters(),
+            encs.fixed_encoder.parameters(),
+            encs.encoder.parameters(),
+            strict=True,
+        ):
+            t.copy_(f)
+            f.copy_(e)

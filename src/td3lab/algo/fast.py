@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from td3lab.algo import td3
-from td3lab.algo.networks import PolicyLayer, policy_forward
+from td3lab.algo.networks import Encoder, PolicyLayer, SaleLayers, policy_forward
 from td3lab.config import NetworkConfig
 
 
@@ -86,33 +86,46 @@ class NumpyPolicy:
     acting is one observation at a time, where PyTorch's per-operator dispatch is most of
     the cost. The same forward as every other acting path (`networks.policy_forward`)."""
 
-    def __init__(self, layers: list[PolicyLayer], spec: NetworkConfig) -> None:
-        """`layers`: `networks.policy_layers` of an actor on the CPU."""
-        self.layers = [
-            (
-                w.numpy(),
-                b.numpy(),
-                None if n is None else (*(t.numpy() for t in n[:4]), n[4]),
-            )
-            for w, b, n in layers
-        ]
+    def __init__(
+        self, layers: list[PolicyLayer], spec: NetworkConfig, sale: SaleLayers | None = None
+    ) -> None:
+        """`layers`: `networks.policy_layers` of an actor on the CPU; `sale`: its encoder's."""
+        self.layers = _numpy_layers(layers)
+        self.sale = None if sale is None else SaleLayers(_numpy_layers(sale.zs), sale.spec)
         self.spec = spec
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """μ(s) for one observation `[obs_dim]`, float32 `[act_dim]` in [-1, 1]."""
-        return policy_forward(self.layers, np.asarray(obs, dtype=np.float32), self.spec)
+        obs = np.asarray(obs, dtype=np.float32)
+        return policy_forward(self.layers, obs, self.spec, self.sale)
 
 
-def acting(layers: list[PolicyLayer], spec: NetworkConfig, device: torch.device) -> Callable:
+def _numpy_layers(layers: list[PolicyLayer]) -> list[PolicyLayer]:
+    return [
+        PolicyLayer(
+            w.numpy(),
+            b.numpy(),
+            None if n is None else (*(t.numpy() for t in n[:4]), n[4]),
+        )
+        for w, b, n in layers
+    ]
+
+
+def acting(
+    layers: list[PolicyLayer],
+    spec: NetworkConfig,
+    device: torch.device,
+    sale: SaleLayers | None = None,
+) -> Callable:
     """μ(s) of observations `[..., obs_dim]` as a NumPy array, for acting in environments:
     through NumPy on a CPU, else `policy_forward` on the device."""
     if device.type == "cpu":
-        return NumpyPolicy(layers, spec)
+        return NumpyPolicy(layers, spec, sale)
 
     def act(obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
-            return policy_forward(layers, obs_t, spec).cpu().numpy()
+            return policy_forward(layers, obs_t, spec, sale).cpu().numpy()
 
     return act
 
@@ -205,9 +218,16 @@ def critic_stage(
     critic_adam: AdamState,
     sums: torch.Tensor,
     clip: td3.ValueClip | None = None,
+    sale: tuple[Encoder, AdamState] | None = None,
 ) -> torch.Tensor | None:
     """A critic-only update, from the batch to the new weights and the logged sums (`[4]`,
-    or `[K, 4]` for K agents); returns LAP's priorities (`td3.update_critics`)."""
+    or `[K, 4]` for K agents); with `sale` (the trained encoder and its Adam), the
+    encoder's step first. Returns LAP's priorities (`td3.update_critics`)."""
+    if sale is not None:
+        encoder, encoder_adam = sale
+        minimize = backward_in_forward_dtypes(adam_minimize(encoder_adam), precision)
+        with autocast(precision, batch.obs.device):
+            td3.update_encoder(encoder, batch, minimize)
     minimize = backward_in_forward_dtypes(adam_minimize(critic_adam), precision)
     with autocast(precision, batch.obs.device):
         stats, priority = td3.update_critics(nets, cfg, batch, noise, minimize, members, clip)
@@ -228,10 +248,14 @@ def full_stage(
     sums: torch.Tensor,
     taus: tuple[td3.Tau, td3.Tau] | None = None,
     clip: td3.ValueClip | None = None,
+    sale: tuple[Encoder, AdamState] | None = None,
 ) -> torch.Tensor | None:
-    """A critic update, then the actor update and the soft update of the targets (unless
-    `cfg.target_update_every` leaves that to the agent); returns LAP's priorities."""
-    priority = critic_stage(nets, cfg, precision, batch, noise, members, critic_adam, sums, clip)
+    """A critic update (after the encoder's, with `sale`), then the actor update and the
+    soft update of the targets (unless `cfg.target_update_every` leaves that to the
+    agent); returns LAP's priorities."""
+    priority = critic_stage(
+        nets, cfg, precision, batch, noise, members, critic_adam, sums, clip, sale
+    )
     minimize = backward_in_forward_dtypes(adam_minimize(actor_adam), precision)
     with autocast(precision, batch.obs.device):
         actor_loss = td3.update_actor_and_targets(nets, cfg, batch.obs, minimize, taus)

@@ -20,22 +20,38 @@ from torch import nn
 from td3lab.config import NetworkConfig
 
 
+def avg_l1_norm(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """x / max(mean |x| over the last dimension, eps): SALE's AvgL1Norm. The mean is taken
+    in float32, also under a bfloat16 autocast (the result is then float32)."""
+    return x / x.float().abs().mean(-1, keepdim=True).clamp(min=eps)
+
+
 class EnsembleMLP(nn.Module):
     """M independent MLPs `in_dim -> hidden... -> out_dim`, evaluated together.
 
     Input `[M, B, in_dim]` (or `[B, in_dim]`, shared by all members); output
     `[M, B, out_dim]`. With batch norm, each hidden linear layer is followed by a
     per-member BatchNorm1d over the batch, then the activation.
+
+    With `extra_in` E > 0 (SALE's actor and critics), layer 0 is linear and AvgL1Norm, with
+    no activation, and its output is concatenated with the extra input `[M, B, E]` (or
+    `[B, E]`) before layer 1, whose fan-in is then `hidden[0] + E`.
     """
 
-    def __init__(self, members: int, in_dim: int, out_dim: int, spec: NetworkConfig) -> None:
+    def __init__(
+        self, members: int, in_dim: int, out_dim: int, spec: NetworkConfig, extra_in: int = 0
+    ) -> None:
         super().__init__()
         self.members = members
         self.spec = spec
+        self.extra_in = extra_in
         sizes = [in_dim, *spec.hidden, out_dim]
+        fan_ins = [in_dim, *spec.hidden]
+        if extra_in:
+            fan_ins[1] += extra_in
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+        for fan_in, fan_out in zip(fan_ins, sizes[1:], strict=True):
             # nn.Linear's default init, drawn per member, as the TD3 reference code uses.
             bound = 1.0 / math.sqrt(fan_in)
             self.weights.append(
@@ -87,8 +103,10 @@ class EnsembleMLP(nn.Module):
         members: slice | None = None,
         detach_params: bool = False,
         batch_stats: bool | None = None,
+        extra: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Evaluate `members` (default all); `detach_params` blocks gradients to the weights,
+        """Evaluate `members` (default all) on `x` (and `extra`, with `extra_in`);
+        `detach_params` blocks gradients to the weights,
         for the actor loss, which differentiates through a critic without training it.
 
         `batch_stats` says whether batch norm normalises with the batch's statistics (and
@@ -114,12 +132,21 @@ class EnsembleMLP(nn.Module):
         m = members.stop - members.start
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(m, *x.shape)
+        if self.extra_in:
+            if extra is None:
+                raise ValueError("this network takes an extra input (SALE's embeddings)")
+            if extra.dim() == 2:
+                extra = extra.unsqueeze(0).expand(m, *extra.shape)
         last = len(weights) - 1
         for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
             if i == last:  # the output layer in float32, also under a bfloat16 autocast
                 with torch.autocast(x.device.type, enabled=False):
                     return _affine(x.float(), w, b)
             x = _affine(x, w, b)
+            if i == 0 and self.extra_in:  # SALE: AvgL1Norm, then [norm, extra]
+                x = avg_l1_norm(x)
+                x = torch.cat([x, extra.to(x.dtype)], dim=-1)
+                continue
             if self.norms:
                 x = self._norm(i, x, members, detach_params, batch_stats)
             x = self._activation(x)
@@ -140,15 +167,23 @@ class Actor(nn.Module):
     """Deterministic policy μ(s) in [-1, 1]^act_dim (the environment rescales).
 
     With `agents` K > 1, the actors of a population as one ensemble: observations
-    `[K, B, obs_dim]`, actions `[K, B, act_dim]`."""
+    `[K, B, obs_dim]`, actions `[K, B, act_dim]`. With `zs_dim` > 0 (SALE), the policy is
+    μ(s, z_s) = tanh(MLP([AvgL1Norm(s W0 + b0), z_s])), given z_s `[B, zs_dim]`."""
 
-    def __init__(self, obs_dim: int, act_dim: int, spec: NetworkConfig, agents: int = 1) -> None:
+    def __init__(
+        self, obs_dim: int, act_dim: int, spec: NetworkConfig, agents: int = 1, zs_dim: int = 0
+    ) -> None:
         super().__init__()
         self.agents = agents
-        self.net = EnsembleMLP(agents, obs_dim, act_dim, spec)
+        self.net = EnsembleMLP(agents, obs_dim, act_dim, spec, extra_in=zs_dim)
 
-    def forward(self, obs: torch.Tensor, batch_stats: bool | None = None) -> torch.Tensor:
-        out = torch.tanh(self.net(obs, batch_stats=batch_stats))
+    def forward(
+        self,
+        obs: torch.Tensor,
+        zs: torch.Tensor | None = None,
+        batch_stats: bool | None = None,
+    ) -> torch.Tensor:
+        out = torch.tanh(self.net(obs, batch_stats=batch_stats, extra=zs))
         return out[0] if self.agents == 1 else out
 
 
@@ -157,17 +192,26 @@ class Critics(nn.Module):
 
     With `agents` K > 1, the N critics of each of K agents: inputs `[K, B, ·]`, output
     `[N, K, B]`. Member i*K + k is critic i of agent k, so that the first critics of all
-    agents (what their actors maximise) are the contiguous members [0, K)."""
+    agents (what their actors maximise) are the contiguous members [0, K).
+
+    With `emb_dim` > 0 (SALE), Q_i(s, a, e) = MLP_i([AvgL1Norm([s, a] W0 + b0), e]), given
+    the embeddings e = [z_sa, z_s] `[B, emb_dim]`, the same for every critic."""
 
     def __init__(
-        self, n: int, obs_dim: int, act_dim: int, spec: NetworkConfig, agents: int = 1
+        self,
+        n: int,
+        obs_dim: int,
+        act_dim: int,
+        spec: NetworkConfig,
+        agents: int = 1,
+        emb_dim: int = 0,
     ) -> None:
         super().__init__()
         self.n = n
         self.agents = agents
         if spec.critic_activation:
             spec = dataclasses.replace(spec, activation=spec.critic_activation)
-        self.net = EnsembleMLP(n * agents, obs_dim + act_dim, 1, spec)
+        self.net = EnsembleMLP(n * agents, obs_dim + act_dim, 1, spec, extra_in=emb_dim)
 
     def _inputs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         x = torch.cat([obs, act], dim=-1)
@@ -179,9 +223,13 @@ class Critics(nn.Module):
         act: torch.Tensor,
         batch_stats: bool | None = None,
         detach_params: bool = False,
+        emb: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        if emb is not None and self.agents > 1:
+            emb = emb.repeat(self.n, 1, 1)
         x = self._inputs(obs, act)
-        out = self.net(x, batch_stats=batch_stats, detach_params=detach_params).squeeze(-1)
+        out = self.net(x, batch_stats=batch_stats, detach_params=detach_params, extra=emb)
+        out = out.squeeze(-1)
         return out if self.agents == 1 else out.view(self.n, self.agents, -1)
 
     def q1(
@@ -190,12 +238,106 @@ class Critics(nn.Module):
         act: torch.Tensor,
         detach_params: bool = False,
         batch_stats: bool | None = None,
+        emb: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The first critic alone, `[B]` (`[K, B]` for K agents): what the actor maximises."""
         x = torch.cat([obs, act], dim=-1)
         members = slice(0, self.agents)
-        out = self.net(x, members=members, detach_params=detach_params, batch_stats=batch_stats)
+        out = self.net(
+            x, members=members, detach_params=detach_params, batch_stats=batch_stats, extra=emb
+        )
         return out[0, :, 0] if self.agents == 1 else out[..., 0]
+
+
+class Encoder(nn.Module):
+    """SALE's encoders (Fujimoto et al., 2023): z_s = AvgL1Norm(MLP_zs(s)) and
+    z_sa = MLP_zsa([z_s, a]), each `obs/zs_dim+act -> hidden... -> zs_dim`. With `agents`
+    K > 1, K agents' encoders stacked: inputs `[K, B, ·]`."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        zs_dim: int,
+        hidden: list[int],
+        activation: str,
+        agents: int = 1,
+    ) -> None:
+        super().__init__()
+        self.agents = agents
+        self.zs_dim = zs_dim
+        spec = NetworkConfig(hidden=list(hidden), activation=activation, batch_norm=False)
+        self.zs_net = EnsembleMLP(agents, obs_dim, zs_dim, spec)
+        self.zsa_net = EnsembleMLP(agents, zs_dim + act_dim, zs_dim, spec)
+
+    def zs(self, obs: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        out = avg_l1_norm(self.zs_net(obs, detach_params=detach_params))
+        return out[0] if self.agents == 1 else out
+
+    def zsa(self, zs: torch.Tensor, act: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        x = torch.cat([zs, act.to(zs.dtype)], dim=-1)
+        out = self.zsa_net(x, detach_params=detach_params)
+        return out[0] if self.agents == 1 else out
+
+    def embeddings(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(z_s, [z_sa, z_s]): what the actor and the critics take."""
+        zs = self.zs(obs)
+        return zs, torch.cat([self.zsa(zs, act), zs], dim=-1)
+
+
+class SaleActor:
+    """A SALE actor with the (fixed) encoder it acts on, called as a plain actor is:
+    μ(s) = actor(s, E.zs(s)). `parameters` and `buffers` are the actor's alone, so that
+    `td3.soft_update` moves the actor and never the encoder."""
+
+    def __init__(self, actor: Actor, encoder: Encoder) -> None:
+        self.actor, self.encoder = actor, encoder
+
+    def __call__(self, obs: torch.Tensor, batch_stats: bool | None = None) -> torch.Tensor:
+        return self.actor(obs, self.encoder.zs(obs), batch_stats=batch_stats)
+
+    def parameters(self) -> Any:
+        return self.actor.parameters()
+
+    def buffers(self) -> Any:
+        return self.actor.buffers()
+
+
+class SaleCritics:
+    """SALE critics with the (fixed) encoder they read, called as plain critics are:
+    Q_i(s, a) = critics(s, a, [E.zsa(E.zs(s), a), E.zs(s)]). The encoder's weights are
+    frozen; gradients reach `a` through z_sa (the actor loss). `parameters` and `buffers`
+    are the critics' alone."""
+
+    def __init__(self, critics: Critics, encoder: Encoder) -> None:
+        self.critics, self.encoder = critics, encoder
+        self.n, self.agents = critics.n, critics.agents
+
+    def __call__(
+        self,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        batch_stats: bool | None = None,
+        detach_params: bool = False,
+    ) -> torch.Tensor:
+        _, emb = self.encoder.embeddings(obs, act)
+        return self.critics(obs, act, batch_stats, detach_params, emb=emb)
+
+    def q1(
+        self,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        detach_params: bool = False,
+        batch_stats: bool | None = None,
+    ) -> torch.Tensor:
+        _, emb = self.encoder.embeddings(obs, act)
+        return self.critics.q1(obs, act, detach_params, batch_stats, emb=emb)
+
+    def parameters(self) -> Any:
+        return self.critics.parameters()
+
+    def buffers(self) -> Any:
+        return self.critics.buffers()
 
 
 class PolicyLayer(NamedTuple):
@@ -230,21 +372,68 @@ def policy_layers(actor: Actor) -> list[PolicyLayer]:
     return layers
 
 
-def policy_forward(layers: list[PolicyLayer], x: Any, spec: NetworkConfig) -> Any:
+def encoder_layers(encoder: Encoder) -> list[PolicyLayer]:
+    """The z_s encoder's layers as views (`policy_layers`), for a SALE policy's forward."""
+    k = encoder.agents
+    layers = []
+    for w, b in zip(encoder.zs_net.weights, encoder.zs_net.biases, strict=True):
+        if k == 1:
+            w, b = w[0], b[0, 0]
+        layers.append(PolicyLayer(w.detach(), b.detach(), None))
+    return layers
+
+
+class SaleLayers(NamedTuple):
+    """A SALE policy's z_s encoder, as `policy_forward` reads it."""
+
+    zs: list[PolicyLayer]
+    spec: NetworkConfig  # the encoder's activation
+
+
+def sale_layers(encoder: Encoder | None) -> SaleLayers | None:
+    """`SaleLayers` on views of `encoder`'s z_s weights; None without an encoder."""
+    if encoder is None:
+        return None
+    return SaleLayers(encoder_layers(encoder), encoder.zs_net.spec)
+
+
+def _activate(x: Any, activation: str, slope: float, xp: Any) -> Any:
+    if activation == "leaky_relu":
+        return xp.where(x > 0, x, x * slope)
+    if activation == "elu":
+        return xp.where(x > 0, x, xp.expm1(x.clip(max=0)))
+    return np.maximum(x, 0) if xp is np else torch.relu(x)
+
+
+def _avg_l1_norm(x: Any, xp: Any) -> Any:
+    if xp is np:
+        return x / np.maximum(np.abs(x).mean(axis=-1, keepdims=True), 1e-8)
+    return x / x.abs().mean(-1, keepdim=True).clamp(min=1e-8)
+
+
+def policy_forward(
+    layers: list[PolicyLayer], x: Any, spec: NetworkConfig, sale: SaleLayers | None = None
+) -> Any:
     """μ(s) in [-1, 1] with batch norm in eval mode, for NumPy arrays or torch tensors of
     observations `[..., obs_dim]`: the policy's one inference forward. Equal to `Actor` in
-    eval mode up to float32 rounding."""
+    eval mode up to float32 rounding. With `sale`, μ(s, z_s) with z_s from its encoder."""
     xp = np if isinstance(x, np.ndarray) else torch
+    zs = None
+    if sale is not None:
+        *zs_hidden, (zw, zb, _) = sale.zs
+        z = x
+        for w, b, _ in zs_hidden:
+            z = _activate(z @ w + b, sale.spec.activation, sale.spec.leaky_relu_slope, xp)
+        zs = _avg_l1_norm(z @ zw + zb, xp)
     *hidden, (w_out, b_out, _) = layers
-    for w, b, norm in hidden:
+    for i, (w, b, norm) in enumerate(hidden):
         x = x @ w + b
+        if i == 0 and zs is not None:  # SALE: [AvgL1Norm(s W0 + b0), z_s], no activation
+            x = _avg_l1_norm(x, xp)
+            x = np.concatenate([x, zs], axis=-1) if xp is np else torch.cat([x, zs], dim=-1)
+            continue
         if norm is not None:
             mean, var, weight, bias, eps = norm
             x = (x - mean) / xp.sqrt(var + eps) * weight + bias
-        if spec.activation == "leaky_relu":
-            x = xp.where(x > 0, x, x * spec.leaky_relu_slope)
-        elif spec.activation == "elu":
-            x = xp.where(x > 0, x, xp.expm1(x.clip(max=0)))
-        else:
-            x = np.maximum(x, 0) if xp is np else torch.relu(x)
+        x = _activate(x, spec.activation, spec.leaky_relu_slope, xp)
     return xp.tanh(x @ w_out + b_out)

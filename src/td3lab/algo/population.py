@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from td3lab.algo import build, fast, td3
-from td3lab.algo.agent import NETWORKS, TD3Agent, target_update_due
+from td3lab.algo.agent import TD3Agent, network_names, refresh_encoders, target_update_due
 from td3lab.algo.td3 import Batch
 from td3lab.config import Config, population_key
 from td3lab.text import warn_once
@@ -97,9 +97,18 @@ class PopulationAgent:
         # The stacked weights are the agents' own (`read_member` below): their random
         # initialisation must not move the process's generator, which checkpoints hold.
         with torch.random.fork_rng(devices=[]):
-            self.nets = build.networks(cfg, obs_dim, self.act_dim, self.device, agents=self.k)
-        self.actor, self.critics, self.actor_target, self.critics_target = self.nets
+            nets = build.networks(cfg, obs_dim, self.act_dim, self.device, agents=self.k)
+            self.encoders = build.encoders(cfg, obs_dim, self.act_dim, self.device, self.k)
+        self.actor, self.critics, self.actor_target, self.critics_target = nets
+        self.nets = build.update_networks(nets, self.encoders)
+        self.network_names = network_names(cfg)
         configs = [a.cfg for a in self.agents]
+        self.encoder_adam = None
+        if self.encoders is not None:
+            self.encoder, self.fixed_encoder, self.fixed_encoder_target = self.encoders
+            self.encoder_adam = self._moments(
+                self.encoder, [c.encoder_lr for c in configs], first.encoder_optimizer
+            )
         self.actor_adam = self._moments(
             self.actor, [c.actor_lr for c in configs], first.actor_optimizer
         )
@@ -128,7 +137,8 @@ class PopulationAgent:
             self.read_member(i)
             self.sums[i] = agent.stats.sums
             agent.stats.sums = self.sums[i]  # the agent's statistics are its row of these
-        self._act = build.acting(self.actor, cfg.network, self.device)
+        acting_encoder = None if self.encoders is None else self.fixed_encoder
+        self._act = build.acting(self.actor, cfg.network, self.device, acting_encoder)
         # Compiled where its agents are (they have found the compiler: `build.compiled`).
         self._compiled = fast.Compiled(self.device) if cfg.compile and first.compiled else None
         self._share_engine()
@@ -149,7 +159,7 @@ class PopulationAgent:
         )
 
     def networks(self) -> dict[str, nn.Module]:
-        return {name: getattr(self, name) for name in NETWORKS}
+        return {name: getattr(self, name) for name in self.network_names}
 
     @property
     def compiled(self) -> bool:
@@ -169,7 +179,7 @@ class PopulationAgent:
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Every critic's estimate, `[N, K, E]`, with batch norm in eval mode."""
-        return self.critics(obs, act)
+        return self.nets.critics(obs, act)
 
     # ---------------------------------------------------------------- the update
     def actor_update_due(self) -> bool:
@@ -185,15 +195,16 @@ class PopulationAgent:
         critic_adam = self.critic_adam.state()
         actor_adam = self.actor_adam.state() if full else None
         clip = self.value_clip
+        sale = None if self.encoder_adam is None else (self.encoder, self.encoder_adam.state())
         priorities = None
         if self._compiled is not None:
             try:
                 if full:
                     priorities = self._compiled.full(
-                        *args, critic_adam, actor_adam, self.sums, self.taus, clip
+                        *args, critic_adam, actor_adam, self.sums, self.taus, clip, sale
                     )
                 else:
-                    priorities = self._compiled.critic(*args, critic_adam, self.sums, clip)
+                    priorities = self._compiled.critic(*args, critic_adam, self.sums, clip, sale)
             except fast.CompileFailed as e:
                 warn_once(f"{e}; the update runs eagerly")
                 self._compiled = None
@@ -201,10 +212,10 @@ class PopulationAgent:
         if self._compiled is None:
             if full:
                 priorities = fast.full_stage(
-                    *args, critic_adam, actor_adam, self.sums, self.taus, clip
+                    *args, critic_adam, actor_adam, self.sums, self.taus, clip, sale
                 )
             else:
-                priorities = fast.critic_stage(*args, critic_adam, self.sums, clip)
+                priorities = fast.critic_stage(*args, critic_adam, self.sums, clip, sale)
         self.priorities = priorities
         self.updates += 1
         self.target_updated = target_update_due(self.cfg, self.updates, full)
@@ -222,6 +233,8 @@ class PopulationAgent:
         """`TD3Agent._update_targets` for all K, each with its own τ: the one place for it."""
         if self.cfg.target_update_every > 0:
             td3.update_targets(self.nets, self.scalars, self.taus)
+        if self.encoders is not None:
+            refresh_encoders(self.encoders)
         if self.value_clip is not None:
             self.value_clip.refresh()
 
@@ -263,10 +276,15 @@ class PopulationAgent:
             mine = net.state_dict(keep_vars=True)
             for key, theirs in own.state_dict(keep_vars=True).items():
                 _move(_agent_slice(net, mine[key], i), theirs, to_agent)
-        for moments, net, optimizer, stepped in (
+        adams = [
             (self.actor_adam, self.actor, agent.actor_optimizer, agent.actor_updates > 0),
             (self.critic_adam, self.critics, agent.critic_optimizer, agent.updates > 0),
-        ):
+        ]
+        if self.encoder_adam is not None:
+            adams.append(
+                (self.encoder_adam, self.encoder, agent.encoder_optimizer, agent.updates > 0)
+            )
+        for moments, net, optimizer, stepped in adams:
             if not stepped:  # Adam has no moments before its first step
                 continue
             state = fast.adam_state(optimizer)  # torch.optim.Adam's tensors, made if missing
@@ -301,7 +319,7 @@ def _check_agents(agents: Sequence[TD3Agent]) -> None:
 def _member_agents(net: nn.Module, p: torch.Tensor) -> torch.Tensor:
     """For each element of `net`'s parameter `p`, the agent that owns it, shaped to
     broadcast against `p` (member m of a K-agent ensemble belongs to agent m mod K)."""
-    members, k = net.net.members, net.agents
+    members, k = _members(net), net.agents
     owner = torch.arange(members, device=p.device) % k
     if p.dim() == 1:  # batch norm: member m owns features [m h, (m + 1) h)
         return owner.repeat_interleave(p.shape[0] // members)
@@ -312,10 +330,15 @@ def _agent_slice(net: nn.Module, t: torch.Tensor, i: int) -> torch.Tensor:
     """The view of agent i's members of a stacked tensor of `net`: members i, i + K, ..."""
     if t.dim() == 0:
         return t
-    members, k = net.net.members, net.agents
+    members, k = _members(net), net.agents
     if t.dim() == 1:
         return t.view(members, -1)[i::k]
     return t[i::k]
+
+
+def _members(net: nn.Module) -> int:
+    """The members of `net`'s ensembles: an actor's or critics', or K for SALE's encoders."""
+    return net.net.members if hasattr(net, "net") else net.agents
 
 
 def _move(stacked: torch.Tensor, own: torch.Tensor, to_agent: bool) -> None:

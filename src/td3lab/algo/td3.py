@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from td3lab.algo.networks import Actor, Critics
+from td3lab.algo.networks import Actor, Critics, Encoder, SaleActor, SaleCritics
 from td3lab.config import Config
 
 # Takes a loss and moves its parameters one optimizer step down its gradient.
@@ -35,10 +35,31 @@ Tau = float | Sequence[torch.Tensor]
 
 
 class Networks(NamedTuple):
-    actor: Actor
-    critics: Critics
-    actor_target: Actor
-    critics_target: Critics
+    """What the update reads. With SALE, `SaleActor`/`SaleCritics` wrappers that call the
+    networks as plain ones on the fixed encoder (the targets: on the fixed target encoder)."""
+
+    actor: Actor | SaleActor
+    critics: Critics | SaleCritics
+    actor_target: Actor | SaleActor
+    critics_target: Critics | SaleCritics
+
+
+def encoder_loss(
+    encoder: Encoder, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
+) -> torch.Tensor:
+    """SALE's loss: mean_{b, j} (z_sa(z_s(s), a) − z_s(s'))², z_s(s') held fixed
+    (`[K]` for K agents)."""
+    with torch.no_grad():
+        next_zs = encoder.zs(next_obs)
+    pred = encoder.zsa(encoder.zs(obs), actions)
+    return ((pred - next_zs) ** 2).mean(dim=(-2, -1))
+
+
+def update_encoder(encoder: Encoder, batch: Batch, minimize: Minimize) -> torch.Tensor:
+    """One step of the trained SALE encoder (before the critics' step); returns its loss."""
+    loss = encoder_loss(encoder, batch.obs, batch.actions, batch.next_obs)
+    minimize(loss.sum())
+    return loss.detach()
 
 
 class ValueClip(NamedTuple):

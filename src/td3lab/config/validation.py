@@ -204,6 +204,15 @@ def _td7_rules(cfg: Config) -> list[Rule]:
         ),
         (cfg.sale_activation in ACTIVATIONS, f"sale_activation must be one of {ACTIVATIONS}"),
         (cfg.encoder_lr > 0, "encoder_lr must be positive"),
+        (
+            not cfg.sale or not cfg.network.batch_norm,
+            "sale needs network.batch_norm=false (SALE's first layers are AvgL1Norm'd)",
+        ),
+        (
+            not cfg.sale or len(cfg.network.hidden) >= 2,
+            "sale needs network.hidden of 2 layers or more (the first is SALE's "
+            "AvgL1Norm'd layer before the embeddings join)",
+        ),
         (cfg.lap_alpha >= 0, "lap_alpha must be >= 0"),
         (cfg.lap_min_priority > 0, "lap_min_priority must be positive"),
         (cfg.target_update_every >= 0, "target_update_every must be >= 0"),

@@ -37,12 +37,23 @@ def mlp_parameters(inputs: int, hidden: list[int], outputs: int, batch_norm: boo
 
 
 def network_parameters(cfg: Config, obs_dim: int, act_dim: int) -> tuple[int, int]:
-    """Parameters of the actor and of one critic."""
+    """Parameters of the actor and of one critic (with SALE, their first hidden layers also
+    take the embeddings: z_s for the actor, [z_sa, z_s] for a critic)."""
     net = cfg.network
+    z = cfg.sale_dim if cfg.sale else 0
+    first = net.hidden[1] if len(net.hidden) > 1 else 0
     return (
-        mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm),
-        mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm),
+        mlp_parameters(obs_dim, net.hidden, act_dim, net.batch_norm) + z * first,
+        mlp_parameters(obs_dim + act_dim, net.hidden, 1, net.batch_norm) + 2 * z * first,
     )
+
+
+def encoder_parameters(cfg: Config, obs_dim: int, act_dim: int) -> int:
+    """Parameters of one SALE encoder (z_s and z_sa); 0 without SALE."""
+    if not cfg.sale:
+        return 0
+    z, hidden = cfg.sale_dim, cfg.sale_hidden
+    return mlp_parameters(obs_dim, hidden, z, False) + mlp_parameters(z + act_dim, hidden, z, False)
 
 
 @dataclass
@@ -77,11 +88,14 @@ class Need:
 def need(cfg: Config, obs_dim: int, act_dim: int, buffer: bool = True) -> Need:
     net = cfg.network
     actor, critic = network_parameters(cfg, obs_dim, act_dim)
-    params = actor + cfg.n_critics * critic
+    # SALE's three encoders and the trained one's gradient and moments: 6 copies, as counted
+    params = actor + cfg.n_critics * critic + encoder_parameters(cfg, obs_dim, act_dim)
     row = 2 * obs_dim + act_dim + 2  # obs, next_obs, action, reward, terminated
     row += cfg.lap  # LAP's priority
     # Forward and backward activations of the actor and of every critic and its target.
     activations = cfg.batch_size * sum(net.hidden) * (1 + 2 * cfg.n_critics) * 4
+    if cfg.sale:  # the encoders' passes: its loss, and the embeddings of every network
+        activations += cfg.batch_size * 2 * sum(cfg.sale_hidden) * (3 + 2 * 3) * 4
     # The loop samples train_freq batches at once, and one more when it collects ahead.
     batches = cfg.train_freq + 1
     return Need(

@@ -23,12 +23,19 @@ from td3lab.train.memory import check_fits
 POLICY_NETWORKS = ("actor", "critics")
 
 
+def policy_networks(cfg: Config) -> tuple[str, ...]:
+    """What a policy file holds: the actor and critics, and with SALE the fixed encoder
+    that both read (the policy is μ(s, z_s(s)))."""
+    return (*POLICY_NETWORKS, "fixed_encoder") if cfg.sale else POLICY_NETWORKS
+
+
 def save_policy(path: Path, agent: TD3Agent, cfg: Config, info: dict[str, Any]) -> None:
-    """The evaluated policy and the online critics alone, where a checkpoint holds the
-    actor and critics (`agent/...`): what `eval` and `record` need. With policy
-    checkpoints the policy is the kept one (`TD3Agent.eval_modules`), saved as `actor`."""
+    """The evaluated policy and the online critics alone (with SALE the fixed encoder the
+    policy reads), where a checkpoint holds them (`agent/...`): what `eval` and `record`
+    need. With policy checkpoints the policy is the kept one (`TD3Agent.eval_modules`),
+    saved under the online names."""
     modules = {"critics": agent.critics, **agent.eval_modules()}
-    networks = {k: dict(modules[k].state_dict()) for k in POLICY_NETWORKS}
+    networks = {k: dict(modules[k].state_dict()) for k in policy_networks(cfg)}
     ckpt.write_state(path, ckpt.POLICY_FORMAT, cfg, {"agent": networks}, info=info)
 
 
@@ -93,7 +100,8 @@ def load_agent(
         source = dict(state)
         if cfg.policy_checkpoints and ckpt.header_format(Path(path)) == ckpt.FORMAT:
             source |= {name: state.get(f"kept_{name}") for name in agent.policy_modules()}
-        agent.load_state_dict({k: source.get(k) for k in POLICY_NETWORKS}, POLICY_NETWORKS)
+        names = policy_networks(cfg)
+        agent.load_state_dict({k: source.get(k) for k in names}, names)
         if cfg.policy_checkpoints:
             agent.keep_policy()
     except StateError as e:
@@ -166,7 +174,10 @@ def export_policy(
     out: Path,
 ) -> Path:
     """The actor's layers as plain tensors (`i.weight` as nn.Linear stores it, `i.bias`, and
-    a hidden layer's batch norm) plus a JSON spec: loadable without td3lab."""
+    a hidden layer's batch norm) plus a JSON spec: loadable without td3lab. Not for SALE
+    policies yet (their forward needs the encoder, which this format does not hold)."""
+    if cfg.sale:
+        raise UsageError("export of SALE policies is not implemented yet (eval and record work)")
     tensors: dict[str, torch.Tensor] = {}
     eps = None
     for i, layer in enumerate(policy_layers(agent.actor)):
