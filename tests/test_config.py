@@ -3,7 +3,6 @@ import dataclasses
 import pytest
 
 from td3lab.config import PRESETS, Config, from_dict, parse_set, resolve
-from td3lab.config.validation import NOT_YET
 from td3lab.errors import UsageError
 from td3lab.train.exploration import exploration_sigma
 
@@ -154,12 +153,6 @@ def test_td7_parts_are_off_in_every_preset():
             "first",
             "",
         )
-
-
-@pytest.mark.parametrize("item", [f"{name}=true" for name in NOT_YET])
-def test_a_td7_part_not_computed_yet_is_refused_not_ignored(item):
-    with pytest.raises(UsageError, match="not implemented yet"):
-        resolve("td3", None, [item])
 
 
 @pytest.mark.parametrize(

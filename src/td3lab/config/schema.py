@@ -180,6 +180,7 @@ PER_AGENT = (
     "seed",
     "actor_lr",
     "critic_lr",
+    "encoder_lr",
     "tau",
     "gamma",
     "exploration_noise",

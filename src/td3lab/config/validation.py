@@ -186,15 +186,10 @@ def _network_rules(cfg: Config) -> list[Rule]:
     ]
 
 
-# TD7's parts that this td3lab does not compute yet: refused, never silently ignored.
-NOT_YET = ("sale",)
-
-
 def _td7_rules(cfg: Config) -> list[Rule]:
     """TD7's parts (docs/td7.md)."""
     hidden = cfg.sale_hidden
     return [
-        *[(not getattr(cfg, name), f"{name} is not implemented yet") for name in NOT_YET],
         (cfg.actor_q in ACTOR_Q, f"actor_q must be one of {ACTOR_Q}"),
         (cfg.sale_dim >= 1, "sale_dim must be positive"),
         (1 <= len(hidden) <= MAX_LAYERS, f"sale_hidden needs 1 to {MAX_LAYERS} layers"),
