@@ -402,7 +402,9 @@ def test_compiled_population_equals_eager():
     eager = PopulationAgent(make_members())
     compiled = PopulationAgent(make_members(mode=("fp32", True)))
     assert compiled.compiled
-    for u in range(2):
+    # 4 updates: those after the refresh at update 2 read the new fixed encoders, which the
+    # refresh writes outside the graphs (in place)
+    for u in range(4):
         b = stacked([batch(10 * u + i) for i in range(3)])
         eager.update(b)
         compiled.update(b)
