@@ -464,7 +464,7 @@ def tiny_run(out, *sets):
     return t
 
 
-def test_a_sale_run_resumes_exactly_and_its_files_act_as_it(tmp_path):
+def test_a_sale_run_resumes_exactly_and_its_files_and_export_act_as_it(tmp_path):
     from conftest import run_cli
     from test_speed_modes import assert_same_networks, rows
 
@@ -492,8 +492,43 @@ def test_a_sale_run_resumes_exactly_and_its_files_act_as_it(tmp_path):
     assert best.policy(obs[0].numpy()).shape == (1,)
     r = run_cli("eval", str(tmp_path / "full"), "--episodes", "1", "--json")
     assert r.returncode == 0, r.stderr
-    # Export cannot hold the encoder yet: refused in one line, no file written.
+    # Export: the documented snippet and td3lab's loading of the file act as the agent.
     out = tmp_path / "policy.safetensors"
     r = run_cli("export", str(tmp_path / "full"), "--checkpoint", "last", "--out", str(out))
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert "SALE" in r.stderr and not out.exists()
+    assert r.returncode == 0, r.stderr
+    expected = last.act(obs) * 2.0  # Pendulum's action bounds are ±2
+    torch.testing.assert_close(documented_snippet(tmp_path)(obs), expected, rtol=1e-5, atol=1e-5)
+    _, exported, _ = load_agent(out)
+    torch.testing.assert_close(exported.act(obs), last.act(obs), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(exported.policy(obs[0].numpy()), last.policy(obs[0].numpy()),
+                               atol=1e-6)  # fmt: skip
+    r = run_cli("eval", str(out), "--episodes", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    # A spec without its `sale` entry does not describe the file's tensors: refused.
+    import json
+
+    spec_path = out.with_suffix(".json")
+    spec = json.loads(spec_path.read_text())
+    del spec["sale"]
+    spec_path.write_text(json.dumps(spec))
+    with pytest.raises(UsageError, match="does not hold the tensors"):
+        load_agent(out)
+
+
+def documented_snippet(folder):
+    """docs/checkpoints.md's loading code, run in `folder` as a user would paste it."""
+    import os
+    import re
+
+    from conftest import ROOT
+
+    doc = (ROOT / "docs" / "checkpoints.md").read_text()
+    snippet = re.search(r"```python\n(.*?)```", doc, re.S).group(1)
+    scope: dict = {}
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        exec(snippet, scope)
+    finally:
+        os.chdir(cwd)
+    return scope["act"]

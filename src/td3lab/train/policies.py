@@ -11,7 +11,7 @@ import torch
 
 from td3lab.algo import fast
 from td3lab.algo.agent import TD3Agent
-from td3lab.algo.networks import policy_layers
+from td3lab.algo.networks import encoder_layers, policy_layers
 from td3lab.config import Config, from_dict
 from td3lab.errors import StateError, UsageError
 from td3lab.runfolder import checkpoint as ckpt
@@ -127,6 +127,14 @@ def load_exported(
         if spec["activation"] == "leaky_relu":
             network["leaky_relu_slope"] = spec["leaky_relu_slope"]
         values = {"env_id": spec["env_id"], "network": network, "n_critics": 1}
+        sale = spec.get("sale")  # SALE's z_s encoder (docs/td7.md), where the policy has one
+        if sale is not None:
+            values |= {
+                "sale": True,
+                "sale_dim": sale["dim"],
+                "sale_hidden": sale["hidden"],
+                "sale_activation": sale["activation"],
+            }
     except (KeyError, TypeError):
         raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy") from None
     cfg = from_dict({**values, "compile": False, "precision": "fp32"})
@@ -136,11 +144,18 @@ def load_exported(
     # The spec's layers against the file's tensors before anything is allocated for them:
     # the exact names, float32, each of its layer's shape, finite.
     sizes = [obs_dim, *cfg.network.hidden, act_dim]
+    fan_ins = list(sizes[:-1])
+    if cfg.sale:  # the actor's layer 1 also takes z_s
+        fan_ins[1] += cfg.sale_dim
     shapes = {}
-    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+    for i, (n_in, n_out) in enumerate(zip(fan_ins, sizes[1:], strict=True)):
         shapes |= {f"{i}.weight": (n_out, n_in), f"{i}.bias": (n_out,)}
         if cfg.network.batch_norm and i < len(cfg.network.hidden):
             shapes |= {f"{i}.{name}": (n_out,) for name in NORM}
+    if cfg.sale:
+        zs_sizes = [obs_dim, *cfg.sale_hidden, cfg.sale_dim]
+        for i, (n_in, n_out) in enumerate(zip(zs_sizes[:-1], zs_sizes[1:], strict=True)):
+            shapes |= {f"zs.{i}.weight": (n_out, n_in), f"zs.{i}.bias": (n_out,)}
     if set(t) != set(shapes):
         raise UsageError(f"{path} does not hold the tensors {spec_path} and {cfg.env_id} need")
     for key, shape in shapes.items():
@@ -158,6 +173,10 @@ def load_exported(
             if layer.norm is not None:
                 for target, name in zip(layer.norm[:4], NORM, strict=True):
                     target.copy_(t[f"{i}.{name}"])
+        if cfg.sale:
+            for i, layer in enumerate(encoder_layers(agent.fixed_encoder)):
+                layer.weight.copy_(t[f"zs.{i}.weight"].T)
+                layer.bias.copy_(t[f"zs.{i}.bias"])
     agent.has_critics = False
     return cfg, agent, loaded
 
@@ -174,10 +193,8 @@ def export_policy(
     out: Path,
 ) -> Path:
     """The actor's layers as plain tensors (`i.weight` as nn.Linear stores it, `i.bias`, and
-    a hidden layer's batch norm) plus a JSON spec: loadable without td3lab. Not for SALE
-    policies yet (their forward needs the encoder, which this format does not hold)."""
-    if cfg.sale:
-        raise UsageError("export of SALE policies is not implemented yet (eval and record work)")
+    a hidden layer's batch norm) plus a JSON spec: loadable without td3lab. With SALE, also
+    the fixed encoder's z_s layers (`zs.{i}.weight`, `zs.{i}.bias`) and the spec's `sale`."""
     tensors: dict[str, torch.Tensor] = {}
     eps = None
     for i, layer in enumerate(policy_layers(agent.actor)):
@@ -186,6 +203,9 @@ def export_policy(
         if layer.norm is not None:
             *values, eps = layer.norm
             tensors |= {f"{i}.{name}": v for name, v in zip(NORM, values, strict=True)}
+    if cfg.sale:
+        for i, layer in enumerate(encoder_layers(agent.fixed_encoder)):
+            tensors |= {f"zs.{i}.weight": layer.weight.T, f"zs.{i}.bias": layer.bias}
     net = cfg.network
     spec = {
         "format": ckpt.EXPORT_FORMAT,
@@ -198,6 +218,17 @@ def export_policy(
         "action_low": action_low,
         "action_high": action_high,
     }
+    if cfg.sale:
+        spec["sale"] = {
+            "dim": cfg.sale_dim,
+            "hidden": cfg.sale_hidden,
+            "activation": cfg.sale_activation,
+            "leaky_relu_slope": (
+                agent.fixed_encoder.zs_net.spec.leaky_relu_slope
+                if cfg.sale_activation == "leaky_relu"
+                else 0.0
+            ),
+        }
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     ckpt.write(out, tensors, {"format": ckpt.EXPORT_FORMAT})
