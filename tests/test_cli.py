@@ -44,12 +44,16 @@ def test_every_preset_trains_on_bipedal_walker(tmp_path, preset):
     with open(out / "evals.csv") as f:
         evals = list(csv.DictReader(f))
     assert [int(e["step"]) for e in evals] == [150, 300]
-    with open(out / "train.csv") as f:
-        train = list(csv.DictReader(f))
-    assert len(train) == 4  # 201 updates, a row every 50
-    assert (train[0]["critic_disagreement"] == "") == (cfg["n_critics"] == 1)
     status = json.loads((out / "run.json").read_text())
     assert status["status"] == "finished" and status["steps_done"] == 300
+    # An update per step from step 100 on (201), or with policy checkpoints one per step
+    # of the episodes that ended since training started (td7).
+    updates = status["updates_done"]
+    assert updates == 201 if not cfg["policy_checkpoints"] else 0 < updates < 201
+    with open(out / "train.csv") as f:
+        train = list(csv.DictReader(f))
+    assert len(train) == updates // 50  # a row every 50 updates
+    assert (train[0]["critic_disagreement"] == "") == (cfg["n_critics"] == 1)
     assert any((out / "tb").iterdir())
 
 

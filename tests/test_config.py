@@ -48,7 +48,7 @@ def test_preset_matches_spec(name):
 
 
 def test_presets_are_all_listed():
-    assert set(PRESETS) == set(TABLE)
+    assert set(PRESETS) == set(TABLE) | {"td7"}
 
 
 def _flat(cfg: Config) -> dict:
@@ -145,7 +145,7 @@ def test_target_critics_defaults_to_every_critic():
 
 def test_td7_parts_are_off_in_every_preset():
     """TD7's fields exist with defaults that leave the paper's presets as they were."""
-    for name in PRESETS:
+    for name in TABLE:
         cfg = resolve(name, None, [])
         assert not (cfg.sale or cfg.lap or cfg.target_value_clip or cfg.policy_checkpoints)
         assert (cfg.target_update_every, cfg.actor_q, cfg.network.critic_activation) == (

@@ -12,7 +12,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from td3lab.config import PRESETS, preset_path, resolve
+    from td3lab.config import PAPER_PRESETS, PRESETS, preset_path, resolve
 
     if args.name:
         print(preset_path(args.name).read_text(), end="")
@@ -32,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
         ("hidden", lambda c: "-".join(map(str, c.network.hidden))),
         ("activation", lambda c: c.network.activation),
         ("batch norm", lambda c: "yes" if c.network.batch_norm else "no"),
+        ("TD7 parts", lambda c: "all" if c.sale and c.lap and c.policy_checkpoints else "none"),
     ]
     rows = [["preset", *(name for name, _ in columns)]]
     rows += [[name, *(str(f(c)) for _, f in columns)] for name, c in cfgs.items()]
@@ -39,8 +40,9 @@ def run(args: argparse.Namespace) -> int:
     for r in rows:
         print("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip())
     shared = cfgs["td3"].to_dict()
-    differing = {k for k in shared if any(c.to_dict()[k] != shared[k] for c in cfgs.values())}
-    print("\nshared by all presets:")
+    paper = [cfgs[name] for name in PAPER_PRESETS]
+    differing = {k for k in shared if any(c.to_dict()[k] != shared[k] for c in paper)}
+    print("\nshared by the paper's five presets (td7's own values: td3lab presets td7):")
     for k, v in shared.items():
         if k not in differing:
             print(f"  {k} = {v}")

@@ -12,6 +12,7 @@ The presets themselves are TOML files in `td3lab/configs/` (plural: data, not co
 """
 
 from td3lab.config.loading import (
+    PAPER_PRESETS,
     PRESETS,
     from_dict,
     load_toml,
@@ -48,6 +49,7 @@ __all__ = [
     "NOISE_SCHEDULES",
     "PER_AGENT",
     "PRECISIONS",
+    "PAPER_PRESETS",
     "PRESETS",
     "Config",
     "NetworkConfig",

@@ -28,7 +28,11 @@ PRESETS: dict[str, str] = {
     "td3": "standard two-critic TD3 (not in the paper; the baseline)",
     "td3-3c": "TD3 with three critics (the paper's TD3-3C)",
     "td3-new-layers": "TD3, 512-512 LeakyReLU layers with batch norm (the paper's TD3-New Layers)",
+    "td7": "TD7 (Fujimoto et al. 2023): TD3 with SALE, LAP, targets every 250 updates, value "
+    "clipping and policy checkpoints (not in the paper; docs/td7.md)",
 }
+# The paper's comparison: every preset but td7.
+PAPER_PRESETS = ("ddpg", "td3-1c", "td3", "td3-3c", "td3-new-layers")
 
 
 def preset_path(name: str) -> Path:
