@@ -155,7 +155,7 @@ def test_workers_auto_is_one_training_per_core_that_fits(
     when memory holds fewer, one when the runs train on a GPU."""
     import torch
 
-    from td3lab.train import loop, memory
+    from td3lab.train import memory, runinfo
 
     cores = schedule.cpu_cores()
     out = tmp_path / "cmp"
@@ -179,7 +179,7 @@ def test_workers_auto_is_one_training_per_core_that_fits(
     assert run_compare(tmp_path / "m", "--workers", "auto", "--dry-run") == 0
     assert planned_split(capsys) == (1, cores)
     monkeypatch.setattr(memory, "available_host", lambda: None)
-    monkeypatch.setattr(loop, "resolve_device", lambda device: torch.device("cuda"))
+    monkeypatch.setattr(runinfo, "resolve_device", lambda device: torch.device("cuda"))
     assert run_compare(tmp_path / "g", "--workers", "auto", "--dry-run") == 0
     assert planned_split(capsys)[0] == 1
 

@@ -206,7 +206,7 @@ def test_failure_leaves_old_output_and_no_temp_file(tmp_path, ext):
     out = tmp_path / f"walker{ext}"
     out.write_bytes(b"old video")
     (tmp_path / f"walker{ext}.json").write_text("old sidecar")
-    real_policy, calls = agent.policy, []
+    real_policy, calls = agent.eval_policy, []
 
     def failing_policy(obs):
         calls.append(1)
@@ -214,7 +214,7 @@ def test_failure_leaves_old_output_and_no_temp_file(tmp_path, ext):
             raise RuntimeError("boom")
         return real_policy(obs)
 
-    agent.policy = failing_policy
+    agent.eval_policy = failing_policy  # record acts with the evaluated policy
     with pytest.raises(RuntimeError, match="boom"):
         record_video(agent, "Pendulum-v1", out)
     assert out.read_bytes() == b"old video"
