@@ -73,17 +73,92 @@ def evals(out: Path) -> list[float]:
 
 
 def run_cli(
-    *args: str, cwd: Path | None = None, timeout: float = 300
+    *args: str, cwd: Path | None = None, timeout: float = 300, fresh: bool = False
 ) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "td3lab", *args, "--no-progress"]
-        if args and args[0] == "train"
-        else [sys.executable, "-m", "td3lab", *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        timeout=timeout,
+    """`td3lab ARGS` (train without its progress bar): its exit code, stdout and stderr.
+
+    In this process (`main(argv)`, the test's td3lab: no interpreter and no torch to start,
+    seconds a call); `fresh=True` starts `python -m td3lab` instead, for what only a new
+    process shows: what its start imports or prints, the current folder on its path, the
+    jemalloc re-exec (`timeout` applies to it alone). Trainings that a command starts
+    (compare) are processes either way."""
+    argv = [*args, "--no-progress"] if args and args[0] == "train" else list(args)
+    if fresh:
+        return subprocess.run(
+            [sys.executable, "-m", "td3lab", *argv],
+            capture_output=True,
+            text=True,
+            cwd=cwd,
+            timeout=timeout,
+        )
+    return _in_process(argv, cwd)
+
+
+def _in_process(argv: list[str], cwd: Path | None) -> subprocess.CompletedProcess:
+    """`main(argv)` as a fresh process would run it: stdout and stderr captured, Python's
+    warnings shown on that stderr under a new process's filters, td3lab's warn-once lines
+    not yet said; the process-wide state a command changes (torch threads, the global RNGs,
+    signal handlers, environment variables, the current folder) put back afterwards."""
+    import contextlib
+    import io
+    import random
+    import warnings
+
+    import numpy as np
+    import torch
+
+    from td3lab import text
+    from td3lab.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    saved = (
+        torch.get_num_threads(),
+        torch.get_rng_state(),
+        np.random.get_state(),
+        random.getstate(),
+        {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)},
+        dict(os.environ),
+        os.getcwd(),
+        text._warned,
     )
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+    text._warned = set()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with (
+            contextlib.redirect_stdout(out),
+            contextlib.redirect_stderr(err),
+            warnings.catch_warnings(),
+        ):
+            warnings.resetwarnings()  # a new process's filters (python -W none), not pytest's
+            for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning,
+                             ResourceWarning):  # fmt: skip
+                warnings.simplefilter("ignore", category)
+            warnings.filterwarnings("default", category=DeprecationWarning, module="__main__")
+            warnings.showwarning = show
+            try:
+                code = main(list(argv))
+            except SystemExit as e:  # argparse's --help and --version, and exits
+                if isinstance(e.code, str):
+                    print(e.code, file=sys.stderr)
+                code = e.code if isinstance(e.code, int) else 0 if e.code is None else 1
+    finally:
+        threads, torch_rng, np_rng, py_rng, handlers, environ, folder, warned = saved
+        os.chdir(folder)
+        torch.set_num_threads(threads)
+        torch.set_rng_state(torch_rng)
+        np.random.set_state(np_rng)
+        random.setstate(py_rng)
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        os.environ.clear()
+        os.environ.update(environ)
+        text._warned = warned
+    return subprocess.CompletedProcess(["td3lab", *argv], code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture

@@ -133,7 +133,11 @@ def test_train_runs_with_jemalloc_unless_told_not_to(tmp_path, monkeypatch, sett
     if setting == "" and found is None:
         pytest.skip("no jemalloc library on this machine (td3lab's dev extra installs Ray's)")
     out = tmp_path / "run"
-    r = run_cli("train", "--env", "Pendulum-v1", "--total-steps", "150", "--out", str(out), *SMALL)
+    # A fresh process: `td3lab` run as a program re-executes itself with jemalloc preloaded.
+    r = run_cli(
+        "train", "--env", "Pendulum-v1", "--total-steps", "150", "--out", str(out), *SMALL,
+        fresh=True,
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr
     status = json.loads((out / "run.json").read_text())
     assert status["allocator"] == ("system" if setting == "0" else "jemalloc")

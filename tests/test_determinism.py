@@ -16,8 +16,10 @@ def rows(path):
 
 
 def test_same_seed_same_run(tmp_path):
+    # One run in a fresh process, the other in this one: two processes, two hash seeds,
+    # and all that this process has computed before, must not move a row.
     outs = []
-    for name in ("a", "b"):
+    for name, fresh in (("a", True), ("b", False)):
         out = tmp_path / name
         r = run_cli(
             "train",
@@ -36,6 +38,7 @@ def test_same_seed_same_run(tmp_path):
             "eval_every=400",
             "--set",
             "eval_episodes=2",
+            fresh=fresh,
         )
         assert r.returncode == 0, r.stderr
         outs.append(out)

@@ -44,11 +44,11 @@ def one_line_error(r, code=2):
     return r.stderr
 
 
-def refused_resume(run, cwd=None):
+def refused_resume(run, cwd=None, fresh=False):
     """`train --resume RUN` refused in one line with every file of the run unchanged: the
     line."""
     before = snapshot(run)
-    err = one_line_error(run_cli("train", "--resume", str(run), cwd=cwd))
+    err = one_line_error(run_cli("train", "--resume", str(run), cwd=cwd, fresh=fresh))
     assert snapshot(run) == before
     return err
 
@@ -101,23 +101,26 @@ def test_a_file_naming_a_module_imports_nothing(tmp_path, reference):
         ["record", str(crafted), "--out", str(tmp_path / "a.gif"), "--max-frames", "2"],
         ["export", str(crafted), "--out", str(tmp_path / "p.safetensors")],
     ):
-        # The current folder is on the path of `python -m td3lab`: evilmod is importable.
-        err = one_line_error(run_cli(*command, cwd=tmp_path))
+        # The current folder is on the path of `python -m td3lab` (a fresh process, not
+        # this one): evilmod is importable.
+        err = one_line_error(run_cli(*command, cwd=tmp_path, fresh=True))
         assert "imports the module 'evilmod'" in err
     run = copy_run(reference, tmp_path / "run")
     config = json.loads((run / "config.json").read_text())
     env(config)
     (run / "config.json").write_text(json.dumps(config))
-    err = refused_resume(run, cwd=tmp_path)
+    err = refused_resume(run, cwd=tmp_path, fresh=True)
     assert "evilmod" in err
-    r = run_cli("report", str(run), "--out", str(tmp_path / "report"), cwd=tmp_path)
+    r = run_cli("report", str(run), "--out", str(tmp_path / "report"), cwd=tmp_path, fresh=True)
     assert r.returncode == 0, r.stderr
     assert not marker.exists(), "a file made td3lab import a module"
 
     # The same id is the user's own choice when they pass it themselves, and only the same.
-    err = one_line_error(run_cli("eval", str(crafted), "--env", "Pendulum-v1", cwd=tmp_path))
+    err = one_line_error(
+        run_cli("eval", str(crafted), "--env", "Pendulum-v1", cwd=tmp_path, fresh=True)
+    )
     assert "was trained on" in err and not marker.exists()
-    r = run_cli("eval", str(crafted), "--env", evil_id, "--episodes", "1", cwd=tmp_path)
+    r = run_cli("eval", str(crafted), "--env", evil_id, "--episodes", "1", cwd=tmp_path, fresh=True)
     assert r.returncode == 0, r.stderr
     assert marker.exists()
 

@@ -114,13 +114,15 @@ def test_an_exported_policy_is_evaluated_like_its_source(tmp_path, preset):
 
 
 def test_the_command_line_itself(tmp_path):
-    r = run_cli()
+    # Fresh processes, as a user starts them: nothing their start prints gets past this.
+    r = run_cli(fresh=True)
     assert r.returncode == 0 and "usage: td3lab" in r.stdout
     for command in ("train", "compare", "report", "eval", "record", "export", "presets"):
         assert command in r.stdout
-    r = run_cli("--version")
+    r = run_cli("--version", fresh=True)
     assert r.returncode == 0 and re.fullmatch(r"td3lab \S+\n", r.stdout)
-    err = one_line(run_cli("train", "--set", "batchsize=64", "--out", str(tmp_path / "x")))
+    argv = ["train", "--set", "batchsize=64", "--out", str(tmp_path / "x")]
+    err = one_line(run_cli(*argv, fresh=True))
     assert "unknown config key 'batchsize'; did you mean 'batch_size'?" in err
     env = {**os.environ, "COLUMNS": "80"}
     r = subprocess.run(
