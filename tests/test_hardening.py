@@ -2,6 +2,7 @@
 sizes are refused before they are allocated; a run that ends stays ended; a full disk is
 one line. Each test is one way the issue's attacker or careless user got through."""
 
+import errno
 import json
 import shutil
 import signal
@@ -365,50 +366,57 @@ def test_a_folder_where_a_file_is_expected_is_one_line(tmp_path, reference):
 
 # ------------------------------------------------------------------ 6: a full disk
 
-FULL_DISK = """
-import errno, sys
-where = sys.argv.pop(1)
-ENOSPC = OSError(errno.ENOSPC, "No space left on device")
-if where == "checkpoint":
-    import td3lab.runfolder.checkpoint as ck
-    real = ck.save_file
-    def save_file(tensors, path, metadata):
-        if "step-000000990" in path:  # what safetensors raises on a full disk
-            raise Exception("Error while serializing: I/O error: No space left (os error 28)")
-        real(tensors, path, metadata)
-    ck.save_file = save_file
-elif where == "csv":
-    import td3lab.runfolder.files as lg
-    real = lg.CsvLog._write_line
-    def write_line(self, values):
-        if self.path.name == "episodes.csv" and self.rows == 6:  # step 1400's episode
-            raise ENOSPC
-        real(self, values)
-    lg.CsvLog._write_line = write_line
-else:  # TensorBoard's writer thread
-    from tensorboard.summary.writer import record_writer
-    real = record_writer.RecordWriter.write
-    count = [0]
-    def write(self, data):
-        count[0] += 1
-        if count[0] > 150:
-            raise ENOSPC
-        real(self, data)
-    record_writer.RecordWriter.write = write
-from td3lab.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
+
+def full_disk(m, where):
+    """Make the disk full, as td3lab's writes see it, at one `where`: the checkpoint of step
+    990, step 1400's row of episodes.csv, or TensorBoard's writer thread after 150 writes
+    (`m`: a monkeypatch context)."""
+    enospc = OSError(errno.ENOSPC, "No space left on device")
+    if where == "checkpoint":
+        import td3lab.runfolder.checkpoint as ck
+
+        real = ck.save_file
+
+        def save_file(tensors, path, metadata):
+            if "step-000000990" in path:  # what safetensors raises on a full disk
+                raise Exception("Error while serializing: I/O error: No space left (os error 28)")
+            real(tensors, path, metadata)
+
+        m.setattr(ck, "save_file", save_file)
+    elif where == "csv":
+        import td3lab.runfolder.files as lg
+
+        real = lg.CsvLog._write_line
+
+        def write_line(self, values):
+            if self.path.name == "episodes.csv" and self.rows == 6:  # step 1400's episode
+                raise enospc
+            real(self, values)
+
+        m.setattr(lg.CsvLog, "_write_line", write_line)
+    else:  # TensorBoard's writer thread
+        from tensorboard.summary.writer import record_writer
+
+        real = record_writer.RecordWriter.write
+        count = [0]
+
+        def write(self, data):
+            count[0] += 1
+            if count[0] > 150:
+                raise enospc
+            real(self, data)
+
+        m.setattr(record_writer.RecordWriter, "write", write)
 
 
 @pytest.mark.parametrize("where", ["checkpoint", "csv", "tensorboard"])
-def test_a_full_disk_is_one_line_and_the_run_resumes_exactly(tmp_path, reference, where):
+def test_a_full_disk_is_one_line_and_the_run_resumes_exactly(
+    tmp_path, reference, where, monkeypatch
+):
     out = tmp_path / "run"
-    r = subprocess.run(
-        [sys.executable, "-c", FULL_DISK, where, *TRAIN, "--out", str(out), "--no-progress"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    with monkeypatch.context() as m:
+        full_disk(m, where)
+        r = run_cli(*TRAIN, "--out", str(out))
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     start, err = r.stderr.strip().splitlines()  # "training ... into DIR", then the error
     assert start.startswith("td3lab: training") and err.startswith("td3lab: error: ")
