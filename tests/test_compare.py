@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import diverging_compare
+from conftest import diverging_compare, run_cli
 
 from td3lab.cli import main
 from td3lab.config import from_dict, resolve
@@ -427,21 +427,21 @@ def png_size(path: Path) -> tuple[int, int]:
 def test_real_comparison_then_report(tmp_path: Path) -> None:
     """Two presets × two seeds on Pendulum-v1, a few thousand steps each, then the report."""
     out = tmp_path / "paper"
+    # Eager fp32 (a compile would cost each tiny run more than it trains): this tests compare
+    # and report, not the speed modes.
     cmd = [
-        sys.executable, "-m", "td3lab", "compare", "--algos", "ddpg,td3", "--seeds", "0,1",
+        "compare", "--algos", "ddpg,td3", "--seeds", "0,1",
         "--env", "Pendulum-v1", "--total-steps", "2000", "--out", str(out),
         "--workers", str(min(2, schedule.cpu_cores())),
         "--set", "network.hidden=[32,32]", "--set", "learning_starts=500",
         "--set", "eval_every=1000", "--set", "eval_episodes=2", "--set", "batch_size=64",
+        "--set", "compile=false", "--set", "precision=fp32",
     ]  # fmt: skip
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    r = run_cli(*cmd)  # in this process; the trainings are processes of their own
     assert r.returncode == 0, r.stdout + r.stderr
     assert len(re.findall(r"^\[\d/4\] (ddpg|td3) seed [01]: finished", r.stdout, re.M)) == 4
 
-    r = subprocess.run(
-        [sys.executable, "-m", "td3lab", "report", str(out)],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    r = run_cli("report", str(out))
     assert r.returncode == 0, r.stderr
     report = out / "report"
     md = (report / "report.md").read_text()
@@ -463,7 +463,7 @@ def test_real_comparison_then_report(tmp_path: Path) -> None:
 
     # Rerunning skips all four, without starting a training.
     started = time.monotonic()
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    r = run_cli(*cmd)
     assert r.returncode == 0 and "0 trained, 4 skipped" in r.stdout
     assert time.monotonic() - started < 60  # a training would take minutes
 
@@ -696,7 +696,7 @@ def test_a_killed_compare_takes_its_training_with_it(tmp_path: Path) -> None:
         for pid in children:  # only where the test fails: the orphan it started
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    r = run_cli(*argv[3:])  # the same command, here in this process
     assert r.returncode == 0, r.stdout + r.stderr
     assert "finished (3,000/3,000 steps)" in r.stdout, r.stdout
     assert layout.read_status(run).finished(3000)
