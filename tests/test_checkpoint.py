@@ -386,6 +386,12 @@ def test_bipedal_walker_resumes_exactly_mid_episode(tmp_path):
         "log_every=100",
         "--set",
         "checkpoint_every=370",
+        # Eager fp32: this tests the replay of Box2D's episode, not the speed modes (whose
+        # exact resume tests/test_speed_modes.py tests), and a compile would cost three times.
+        "--set",
+        "compile=false",
+        "--set",
+        "precision=fp32",
     ]
     ref = tmp_path / "ref"
     r = run_cli(*train, "--out", str(ref))
