@@ -20,7 +20,7 @@ PENDULUM = ["--env", "Pendulum-v1", *SMALL, "--set", "eval_episodes=2"]
 def test_compare_shows_progress_lines_without_a_terminal(tmp_path):
     out = tmp_path / "cmp"
     r = run_cli(
-        "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "4000",
+        "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "2000",
         *PENDULUM, "--set", "eval_every=1000", "--out", str(out), "--progress-every", "0.5",
         "--threads", "1",
     )  # fmt: skip
@@ -28,14 +28,14 @@ def test_compare_shows_progress_lines_without_a_terminal(tmp_path):
     text = r.stdout
     assert f"each run's log: {out / 'logs'}/RUN.log" in text
     jobs = re.findall(
-        r"^progress: ([\d,]+)/4,000 steps \([\d.]+%\), (?:[\d,]+|—) steps/s, ETA", text, re.M
+        r"^progress: ([\d,]+)/2,000 steps \([\d.]+%\), (?:[\d,]+|—) steps/s, ETA", text, re.M
     )
     assert len(jobs) >= 2, text
     assert int(jobs[-1].replace(",", "")) > int(jobs[0].replace(",", ""))  # it moves
-    assert re.search(r"^  td3 seed 0: [\d,]+/4,000 steps, [\d,]+ steps/s, .*, ETA ", text, re.M)
-    assert re.search(r"last eval -?[\d.]+ at step [1-4],000", text), text
+    assert re.search(r"^  td3 seed 0: [\d,]+/2,000 steps, [\d,]+ steps/s, .*, ETA ", text, re.M)
+    assert re.search(r"last eval -?[\d.]+ at step 1,000", text), text
     assert re.search(
-        r"^td3lab compare: projected total .* for 4,000 steps at the first", text, re.M
+        r"^td3lab compare: projected total .* for 2,000 steps at the first", text, re.M
     )
 
 
