@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from conftest import run_cli
 
 from td3lab.cli import main
 
@@ -34,10 +35,12 @@ pytestmark = pytest.mark.xdist_group("ray")
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ["ddpg__seed0", "ddpg__seed1", "td3__seed0", "td3__seed1"]
 # 2 presets × 2 seeds on Pendulum-v1, a few thousand steps each, small networks; a
-# checkpoint every 500 steps, so that a run has several before it ends.
+# checkpoint every 500 steps, so that a run has several before it ends. Random actions (fast)
+# to step 2,000, where the kills and the Ctrl-C below come, then 2,000 steps of learning:
+# the time the tests need to act while the runs train.
 SWEEP = [
     "--algos", "ddpg,td3", "--seeds", "0,1", "--env", "Pendulum-v1", "--total-steps", "4000",
-    "--set", "network.hidden=[32,32]", "--set", "learning_starts=500",
+    "--set", "network.hidden=[32,32]", "--set", "learning_starts=2000",
     "--set", "buffer_size=5000", "--set", "batch_size=32", "--set", "eval_every=1000",
     "--set", "eval_episodes=1", "--set", "checkpoint_every=500", "--set", "log_every=500",
     # Plain eager fp32 whatever the defaults: this tests the backend, not the speed options.
@@ -388,11 +391,10 @@ def test_sweep_on_two_nodes_survives_ctrl_c_and_killed_tasks(cluster: Cluster, t
         assert _newest_checkpoint(out / r) > 0
     assert not [p for r in RUNS for p in _train_processes(cluster.tmp, r)]
 
-    # The local backend's results, to compare with (run while nothing else trains).
+    # The local backend's results, to compare with (run while nothing else trains), from
+    # this process: its trainings are processes of their own.
     local = tmp_path / "local"
-    r = subprocess.run(
-        compare_cmd(local, "--workers", "2"), capture_output=True, text=True, timeout=300
-    )
+    r = run_cli(*compare_cmd(local, "--workers", "2")[3:])
     assert r.returncode == 0, r.stdout + r.stderr
 
     # Phase 2: the same command again; kill a Ray worker running one task and the training
@@ -536,6 +538,7 @@ def test_shared_out_trains_in_place_one_run_at_a_time(cluster: Cluster, tmp_path
                       "--transfer", "shared", "--max-concurrent", "1")  # fmt: skip
     cmd[cmd.index("ddpg,td3")] = "td3"
     cmd[cmd.index("4000")] = "1500"
+    cmd[cmd.index("learning_starts=2000")] = "learning_starts=500"  # 1,000 updates each
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=cluster.env)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 trained" in r.stdout and r.stdout.count("(shared --out)") == 2, r.stdout
@@ -565,9 +568,10 @@ def test_a_population_is_one_task_and_gives_the_local_backends_runs(
     def cmd(folder: Path, *extra: str) -> list[str]:
         argv = compare_cmd(folder, *extra, population=True)
         argv[argv.index("4000")] = "2000"  # a checkpoint every 500: four before the end
+        argv[argv.index("learning_starts=2000")] = "learning_starts=500"
         return argv
 
-    r = subprocess.run(cmd(local, "--workers", "1"), capture_output=True, text=True, timeout=300)
+    r = run_cli(*cmd(local, "--workers", "1")[3:])  # from this process, as above
     assert r.returncode == 0, r.stdout + r.stderr
     killed: list[int] = []
 
