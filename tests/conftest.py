@@ -196,10 +196,20 @@ RESUME_TRAIN = [
 
 @pytest.fixture(scope="session")
 def reference(tmp_path_factory):
-    """RESUME_TRAIN run once for the session; tests copy it before they change anything."""
-    out = tmp_path_factory.mktemp("ref") / "run"
-    r = run_cli(*RESUME_TRAIN, "--out", str(out))
-    assert r.returncode == 0, r.stderr
+    """RESUME_TRAIN run once for the session, and once for all of its xdist workers (the
+    first to ask trains it into their shared folder, the others wait for it); tests copy it
+    before they change anything."""
+    from filelock import FileLock
+
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker's basetemp is in the session's
+        shared = shared.parent
+    out = shared / "reference" / "run"
+    with FileLock(str(shared / "reference.lock")):
+        if not (out / "run.json").is_file() or '"finished"' not in (out / "run.json").read_text():
+            out.parent.mkdir(exist_ok=True)
+            r = run_cli(*RESUME_TRAIN, "--out", str(out), "--force")
+            assert r.returncode == 0, r.stderr
     return out
 
 
