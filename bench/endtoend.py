@@ -92,14 +92,19 @@ def end_to_end_schedule(paired: list[Any], once: list[Any], rounds: int) -> list
 def end_to_end_runs(
     a: argparse.Namespace, fastest: tuple[str, bool], fastest_fp32: tuple[str, bool]
 ) -> dict[str, Run]:
-    """The td3lab runs by name; train_freq > 1 deviates from one update per step."""
+    """The td3lab runs by name; train_freq > 1 deviates from one update per step. Quick mode
+    takes the code path once per train_freq: the default mode and the deviation (the fastest
+    modes are the same path in another mode, and a compile each)."""
     k = a.train_freq
-    return {
+    runs = {
         "default": (*default_mode(a.device), 1),
         "fastest": (*fastest, 1),
         "fastest fp32": (*fastest_fp32, 1),
         f"fastest, train_freq={k} (deviation)": (*fastest, k),
     }
+    if a.quick:
+        del runs["fastest"], runs["fastest fp32"]
+    return runs
 
 
 def run_schedule(

@@ -29,7 +29,7 @@ def worker_rss(a: argparse.Namespace) -> dict[str, Any]:
     from td3lab.config import resolve
     from td3lab.train.loop import Trainer
 
-    steps = 300 if a.quick else 1000
+    steps = 100 if a.quick else 1000
     sets = ["learning_starts=0", "eval_episodes=1", f"eval_every={steps}", "log_every=100"]
     sets += [f"precision='{a.precision}'", f"compile={a.compile}"]
     cfg = resolve(
@@ -63,11 +63,12 @@ def worker_rss(a: argparse.Namespace) -> dict[str, Any]:
 def measure_memory(
     a: argparse.Namespace, fastest: tuple[str, bool], env: dict[str, str]
 ) -> dict[str, Any]:
-    """The default mode's and, where it differs, the fastest mode's; {name (mode): result}."""
+    """The default mode's and, where it differs, the fastest mode's (quick mode: the default
+    mode's alone); {name (mode): result}."""
     print("bench: memory with a full 1M buffer", flush=True)
     memory: dict[str, Any] = {}
     memory_runs = {"default": default_mode(a.device), "fastest": fastest}
-    if memory_runs["fastest"] == memory_runs["default"]:
+    if memory_runs["fastest"] == memory_runs["default"] or a.quick:
         del memory_runs["fastest"]
     for name, mode in memory_runs.items():
         flags = ["--precision", mode[0], "--compile", compile_flag(mode[1])]

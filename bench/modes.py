@@ -75,7 +75,7 @@ def worker_update(a: argparse.Namespace) -> dict[str, Any]:
     agent.update(batches[1])
     sync()
     first_two = time.perf_counter() - start
-    for i in range(20 if a.quick else 100):
+    for i in range(5 if a.quick else 100):
         agent.update(batches[i % 32])
     sync()
     marks = [(0, time.perf_counter())]

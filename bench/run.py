@@ -60,7 +60,9 @@ __all__ = ["end_to_end_schedule", "main", "pooled", "worker_main"]  # tests/test
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description="td3lab's speed benchmark (see docs/speed.md)")
-    p.add_argument("--quick", action="store_true", help="a few hundred updates per measurement")
+    p.add_argument(
+        "--quick", action="store_true", help="every code path, a few dozen updates per measurement"
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--skip-sb3", action="store_true", help="do not run stable-baselines3")
@@ -75,12 +77,14 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=RESULTS, help="folder for the results")
     a = p.parse_args()
     quick = a.quick
-    a.seconds = 1.0 if quick else 3.0  # steady-state measurement per preset and mode
-    a.window = 25 if quick else 100  # updates per window
+    # Quick mode (the test suite's) takes each code path with as little work as gives a
+    # rate: a window or two per measurement, its figures are no measurement.
+    a.seconds = 0.25 if quick else 3.0  # steady-state measurement per preset and mode
+    a.window = 10 if quick else 100  # updates per window
     a.learning_starts = 300 if quick else 10_000
-    a.e2e_steps = 400 if quick else 4_000
+    a.e2e_steps = 200 if quick else 4_000
     a.sb3_steps = 300 if quick else 2_500
-    a.e2e_window = 100 if quick else 250
+    a.e2e_window = 50 if quick else 250
     a.rounds = 1 if quick else 2  # alternating td3lab and SB3 end-to-end runs
     a.worker_flags = ["--device", a.device] + (["--quick"] if quick else [])
     return a
@@ -112,7 +116,8 @@ def header(a: argparse.Namespace) -> dict[str, Any]:
             "sb3_learning_steps": a.sb3_steps,
             "end_to_end_window_steps": a.e2e_window,
             "end_to_end_rounds": a.rounds,
-            "end_to_end": "eval_episodes=0, checkpoint_every=0 (only the final one)",
+            "end_to_end": "eval_episodes=0, checkpoint_every=0 (only the final one)"
+            + ("; quick: the default mode and the train_freq deviation only" if a.quick else ""),
             "jemalloc": allocator.find_jemalloc(),
         },
     }
