@@ -129,7 +129,9 @@ def test_every_mode_computes_the_fp32_eager_update(preset, mode):
 def test_numpy_policy_is_the_actor_after_every_kind_of_write(tmp_path, preset, mode):
     """`policy` reads the actor's memory through NumPy views, built once: they must follow
     the update (compiled or not), the batch-norm statistics, and a checkpoint load."""
-    agent = make_agent(preset, mode)
+    # policy_delay=1: each of the updates below writes the actor (a critics-only update
+    # writes nothing the policy reads), through one compiled stage, not two.
+    agent = make_agent(preset, mode, "policy_delay=1")
     obs = fixed_batch(5).obs
 
     def assert_policy_is_actor():
@@ -143,7 +145,7 @@ def test_numpy_policy_is_the_actor_after_every_kind_of_write(tmp_path, preset, m
         agent.update(fixed_batch(k))
     assert not np.allclose(agent.policy(obs[0].numpy()), before)
     assert_policy_is_actor()
-    other = make_agent(preset, mode, "seed=7")
+    other = make_agent(preset, mode, "policy_delay=1", "seed=7")
     path = tmp_path / "policy.safetensors"
     save_policy(path, other, other.cfg, {})
     agent.load_state_dict(ckpt.read_state(ckpt.read(path))["agent"], ("actor", "critics"))
