@@ -425,17 +425,17 @@ def png_size(path: Path) -> tuple[int, int]:
 
 
 def test_real_comparison_then_report(tmp_path: Path) -> None:
-    """Two presets × two seeds on Pendulum-v1, a few thousand steps each, then the report."""
+    """Two presets × two seeds on Pendulum-v1, a thousand steps each, then the report."""
     out = tmp_path / "paper"
     # Eager fp32 (a compile would cost each tiny run more than it trains): this tests compare
     # and report, not the speed modes.
     cmd = [
         "compare", "--algos", "ddpg,td3", "--seeds", "0,1",
-        "--env", "Pendulum-v1", "--total-steps", "2000", "--out", str(out),
+        "--env", "Pendulum-v1", "--total-steps", "1000", "--out", str(out),
         "--workers", str(min(2, schedule.cpu_cores())),
         "--set", "network.hidden=[32,32]", "--set", "learning_starts=500",
-        "--set", "eval_every=1000", "--set", "eval_episodes=2", "--set", "batch_size=64",
-        "--set", "compile=false", "--set", "precision=fp32",
+        "--set", "eval_every=500", "--set", "eval_episodes=2", "--set", "batch_size=64",
+        "--set", "log_every=100", "--set", "compile=false", "--set", "precision=fp32",
     ]  # fmt: skip
     r = run_cli(*cmd)  # in this process; the trainings are processes of their own
     assert r.returncode == 0, r.stdout + r.stderr
