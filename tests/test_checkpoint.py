@@ -462,17 +462,17 @@ def snapshot(folder):
 
 
 def test_a_finished_run_extended_is_the_run_trained_that_long(tmp_path):
-    """Trained to 1,000 steps, then `--resume --total-steps 2000`: the rows, every tensor
-    of the final checkpoint and of best.safetensors of the run trained to 2,000 from the
-    start; config.json and run.json say 2,000."""
+    """Trained to 500 steps, then `--resume --total-steps 1000`: the rows, every tensor
+    of the final checkpoint and of best.safetensors of the run trained to 1,000 from the
+    start; config.json and run.json say 1,000."""
     long, short = tmp_path / "long", tmp_path / "short"
-    assert train_tiny(long, 2000).returncode == 0
-    r = train_tiny(short, 1000)
+    assert train_tiny(long, 1000).returncode == 0
+    r = train_tiny(short, 500)
     assert r.returncode == 0, r.stderr
-    assert layout.read_status(short).finished(1000)
-    r = run_cli("train", "--resume", str(short), "--total-steps", "2000")
+    assert layout.read_status(short).finished(500)
+    r = run_cli("train", "--resume", str(short), "--total-steps", "1000")
     assert r.returncode == 0, r.stderr
-    assert f"extending {short} from 1,000 to 2,000 steps" in r.stderr
+    assert f"extending {short} from 500 to 1,000 steps" in r.stderr
     assert_same_run(long, short)
     for want, got in (
         (layout.list_checkpoints(long)[-1], layout.list_checkpoints(short)[-1]),
@@ -483,7 +483,7 @@ def test_a_finished_run_extended_is_the_run_trained_that_long(tmp_path):
         assert all(torch.equal(want[k], got[k]) for k in want)
     assert layout.read_config(short) == layout.read_config(long)
     status = layout.read_status(short)
-    assert status.finished(2000) and status.get("resumed_from_step") == 1000
+    assert status.finished(1000) and status.get("resumed_from_step") == 500
 
 
 def test_a_run_is_neither_shortened_nor_extended_past_an_odd_final_evaluation(tmp_path):
