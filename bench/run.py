@@ -77,8 +77,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=RESULTS, help="folder for the results")
     a = p.parse_args()
     quick = a.quick
-    # Quick mode (the test suite's) takes each code path with as little work as gives a
-    # rate: a window or two per measurement, its figures are no measurement.
+    # Quick mode (the test suite's) takes each code path with as little work as still gives
+    # a rate: a window or two per measurement, so its rates say nothing about speed.
     a.seconds = 0.25 if quick else 3.0  # steady-state measurement per preset and mode
     a.window = 10 if quick else 100  # updates per window
     a.learning_starts = 300 if quick else 10_000
