@@ -93,18 +93,21 @@ def end_to_end_runs(
     a: argparse.Namespace, fastest: tuple[str, bool], fastest_fp32: tuple[str, bool]
 ) -> dict[str, Run]:
     """The td3lab runs by name; train_freq > 1 deviates from one update per step. Quick mode
-    takes the code path once per train_freq: the default mode and the deviation (the fastest
-    modes are the same path in another mode, and a compile each)."""
+    takes the code path once per train_freq, eagerly in the default precision: the modes are
+    the same path, and a compile would cost each of its short runs more than it trains."""
     k = a.train_freq
-    runs = {
+    if a.quick:
+        precision = default_mode(a.device)[0]
+        return {
+            "default precision (quick)": (precision, False, 1),
+            f"default precision, train_freq={k} (quick deviation)": (precision, False, k),
+        }
+    return {
         "default": (*default_mode(a.device), 1),
         "fastest": (*fastest, 1),
         "fastest fp32": (*fastest_fp32, 1),
         f"fastest, train_freq={k} (deviation)": (*fastest, k),
     }
-    if a.quick:
-        del runs["fastest"], runs["fastest fp32"]
-    return runs
 
 
 def run_schedule(

@@ -64,11 +64,13 @@ def measure_memory(
     a: argparse.Namespace, fastest: tuple[str, bool], env: dict[str, str]
 ) -> dict[str, Any]:
     """The default mode's and, where it differs, the fastest mode's (quick mode: the default
-    mode's alone); {name (mode): result}."""
+    precision's, eagerly, as its end-to-end runs); {name (mode): result}."""
     print("bench: memory with a full 1M buffer", flush=True)
     memory: dict[str, Any] = {}
     memory_runs = {"default": default_mode(a.device), "fastest": fastest}
-    if memory_runs["fastest"] == memory_runs["default"] or a.quick:
+    if a.quick:
+        memory_runs = {"default precision (quick)": (default_mode(a.device)[0], False)}
+    elif memory_runs["fastest"] == memory_runs["default"]:
         del memory_runs["fastest"]
     for name, mode in memory_runs.items():
         flags = ["--precision", mode[0], "--compile", compile_flag(mode[1])]

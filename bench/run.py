@@ -117,7 +117,7 @@ def header(a: argparse.Namespace) -> dict[str, Any]:
             "end_to_end_window_steps": a.e2e_window,
             "end_to_end_rounds": a.rounds,
             "end_to_end": "eval_episodes=0, checkpoint_every=0 (only the final one)"
-            + ("; quick: the default mode and the train_freq deviation only" if a.quick else ""),
+            + ("; quick: eager, in the default precision" if a.quick else ""),
             "jemalloc": allocator.find_jemalloc(),
         },
     }
