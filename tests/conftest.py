@@ -19,6 +19,29 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """`--dist loadgroup` (`make test`) keeps an `xdist_group` on one worker by an `@group`
+    suffix to each test's node id, which pytest-xdist 3.8 writes where pytest 9.2 no longer
+    reads it (its node ids are structured: pytest-dev/pytest-xdist#1386). Unfixed, the
+    groups spread over both workers, and each starts test_ray.py's Ray cluster and trains
+    test_population.py's reference. So each xdist worker writes the suffix here, where
+    pytest reads it, unless it is there already."""
+    if not os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "loadgroup", 0):
+        return
+    try:
+        from _pytest.nodeid import NodeId
+    except ImportError:  # a pytest whose node ids are plain strings: xdist's suffix works
+        return
+    for item in items:
+        groups = {
+            str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+            for mark in item.iter_markers("xdist_group")
+        }
+        if groups and "@" not in item.nodeid.rsplit("]", 1)[-1]:
+            item._id = NodeId.parse(f"{item.nodeid}@{'_'.join(sorted(groups))}")
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # What a trainer sets for its process (denormals flushed), for the agents that tests
     # build directly too, so that none computes differently for running after a trainer.
