@@ -92,8 +92,16 @@ def end_to_end_schedule(paired: list[Any], once: list[Any], rounds: int) -> list
 def end_to_end_runs(
     a: argparse.Namespace, fastest: tuple[str, bool], fastest_fp32: tuple[str, bool]
 ) -> dict[str, Run]:
-    """The td3lab runs by name; train_freq > 1 deviates from one update per step."""
+    """The td3lab runs by name; train_freq > 1 deviates from one update per step. Quick mode
+    takes the code path once per train_freq, eagerly in the default precision: the modes are
+    the same path, and a compile would cost each of its short runs more than it trains."""
     k = a.train_freq
+    if a.quick:
+        precision = default_mode(a.device)[0]
+        return {
+            "default precision (quick)": (precision, False, 1),
+            f"default precision, train_freq={k} (quick deviation)": (precision, False, k),
+        }
     return {
         "default": (*default_mode(a.device), 1),
         "fastest": (*fastest, 1),

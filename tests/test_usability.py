@@ -20,7 +20,7 @@ PENDULUM = ["--env", "Pendulum-v1", *SMALL, "--set", "eval_episodes=2"]
 def test_compare_shows_progress_lines_without_a_terminal(tmp_path):
     out = tmp_path / "cmp"
     r = run_cli(
-        "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "4000",
+        "compare", "--algos", "td3", "--seeds", "0", "--total-steps", "2000",
         *PENDULUM, "--set", "eval_every=1000", "--out", str(out), "--progress-every", "0.5",
         "--threads", "1",
     )  # fmt: skip
@@ -28,14 +28,14 @@ def test_compare_shows_progress_lines_without_a_terminal(tmp_path):
     text = r.stdout
     assert f"each run's log: {out / 'logs'}/RUN.log" in text
     jobs = re.findall(
-        r"^progress: ([\d,]+)/4,000 steps \([\d.]+%\), (?:[\d,]+|—) steps/s, ETA", text, re.M
+        r"^progress: ([\d,]+)/2,000 steps \([\d.]+%\), (?:[\d,]+|—) steps/s, ETA", text, re.M
     )
     assert len(jobs) >= 2, text
     assert int(jobs[-1].replace(",", "")) > int(jobs[0].replace(",", ""))  # it moves
-    assert re.search(r"^  td3 seed 0: [\d,]+/4,000 steps, [\d,]+ steps/s, .*, ETA ", text, re.M)
-    assert re.search(r"last eval -?[\d.]+ at step [1-4],000", text), text
+    assert re.search(r"^  td3 seed 0: [\d,]+/2,000 steps, [\d,]+ steps/s, .*, ETA ", text, re.M)
+    assert re.search(r"last eval -?[\d.]+ at step 1,000", text), text
     assert re.search(
-        r"^td3lab compare: projected total .* for 4,000 steps at the first", text, re.M
+        r"^td3lab compare: projected total .* for 2,000 steps at the first", text, re.M
     )
 
 
@@ -114,13 +114,15 @@ def test_an_exported_policy_is_evaluated_like_its_source(tmp_path, preset):
 
 
 def test_the_command_line_itself(tmp_path):
-    r = run_cli()
+    # Fresh processes, as a user starts them: nothing their start prints gets past this.
+    r = run_cli(fresh=True)
     assert r.returncode == 0 and "usage: td3lab" in r.stdout
     for command in ("train", "compare", "report", "eval", "record", "export", "presets"):
         assert command in r.stdout
-    r = run_cli("--version")
+    r = run_cli("--version", fresh=True)
     assert r.returncode == 0 and re.fullmatch(r"td3lab \S+\n", r.stdout)
-    err = one_line(run_cli("train", "--set", "batchsize=64", "--out", str(tmp_path / "x")))
+    argv = ["train", "--set", "batchsize=64", "--out", str(tmp_path / "x")]
+    err = one_line(run_cli(*argv, fresh=True))
     assert "unknown config key 'batchsize'; did you mean 'batch_size'?" in err
     env = {**os.environ, "COLUMNS": "80"}
     r = subprocess.run(
