@@ -15,37 +15,70 @@ REFERENCE = {"2x256x400x300": (256, 400, 300), "2x256x512x512": (256, 512, 512)}
 
 
 def update_matmuls(cfg: Any, obs_dim: int, act_dim: int) -> list[dict[str, Any]]:
-    """Every matrix product of one update (critic stage every update, actor stage every
-    `policy_delay`), as (members, rows, inner, cols, count per update, layer kind)."""
-    n, h, d = cfg.n_critics, cfg.network.hidden, cfg.policy_delay
-    actor = [obs_dim, *h, act_dim]
-    critic = [obs_dim + act_dim, *h, 1]
+    """Every matrix product of one update as td3lab computes it (critic stage every update,
+    actor stage every `policy_delay`; with SALE the encoder's step first and the encoders'
+    products wherever an actor or critic reads an embedding), as (members, rows, inner,
+    cols, count per update, layer kind). tests/test_bench.py checks it against the products
+    of real updates."""
+    n, d = cfg.n_critics, cfg.policy_delay
+    e = cfg.sale_dim if cfg.sale else 0
+    actor = layers(obs_dim, cfg.network.hidden, act_dim, extra=e)
+    critic = layers(obs_dim + act_dim, cfg.network.hidden, 1, extra=2 * e)
+    zs = layers(obs_dim, cfg.sale_hidden, e) if e else []
+    zsa = layers(e + act_dim, cfg.sale_hidden, e) if e else []
+    q_actor = n if cfg.actor_q == "mean" else 1  # the critics the actor's loss reads
     calls: list[dict[str, Any]] = []
 
     def add(m: int, rows: int, inner: int, cols: int, per: float, output: bool) -> None:
         calls.append({"m": m, "shape": (rows, inner, cols), "per_update": per, "output": output})
 
-    def forward(sizes: list[int], m: int, per: float) -> None:
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-            add(m, BATCH, a, b, per, i == len(sizes) - 2)
+    def forward(net: list[tuple[int, int]], m: int, per: float) -> None:
+        for i, (a, b) in enumerate(net):
+            add(m, BATCH, a, b, per, i == len(net) - 1)
 
-    def backward(sizes: list[int], m: int, per: float, weights: bool, first_input: bool) -> None:
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-            out = i == len(sizes) - 2
+    def backward(
+        net: list[tuple[int, int]], m: int, per: float, weights: bool, first_input: bool
+    ) -> None:
+        for i, (a, b) in enumerate(net):
+            out = i == len(net) - 1
             if weights:  # dW = xᵀ g: [a, B] x [B, b]
                 add(m, a, BATCH, b, per, out)
             if i > 0 or first_input:  # dx = g Wᵀ: [B, b] x [b, a]
                 add(m, BATCH, b, a, per, out)
 
+    def embeddings(per: float) -> None:  # z_s, then z_sa, on the fixed encoders
+        forward(zs, 1, per)
+        forward(zsa, 1, per)
+
+    if e:  # the encoder's step: z_s(s'), z_s(s), z_sa; back through z_sa to z_s
+        forward(zs, 1, 2.0)
+        forward(zsa, 1, 1.0)
+        backward(zsa, 1, 1.0, weights=True, first_input=True)
+        backward(zs, 1, 1.0, weights=True, first_input=False)
+    forward(zs, 1, 1.0)  # the target actor's z_s(s') (none without SALE)
     forward(actor, 1, 1.0)  # target actor
+    embeddings(1.0)
     forward(critic, n, 1.0)  # target critics
+    embeddings(1.0)
     forward(critic, n, 1.0)  # critics
     backward(critic, n, 1.0, weights=True, first_input=False)
+    forward(zs, 1, 1.0 / d)  # the actor's z_s(s)
     forward(actor, 1, 1.0 / d)  # actor
-    forward(critic, 1, 1.0 / d)  # Q_1 of the actor's action
-    backward(critic, 1, 1.0 / d, weights=False, first_input=True)  # through Q_1 to the action
+    embeddings(1.0 / d)
+    forward(critic, q_actor, 1.0 / d)  # Q of the actor's action
+    backward(critic, q_actor, 1.0 / d, weights=False, first_input=True)  # to the action
+    backward(zsa, 1, 1.0 / d, weights=False, first_input=True)  # and through z_sa
     backward(actor, 1, 1.0 / d, weights=True, first_input=False)
     return calls
+
+
+def layers(in_dim: int, hidden: list[int], out_dim: int, extra: int = 0) -> list[tuple[int, int]]:
+    """A network's (fan-in, fan-out) per layer; `extra` (SALE's embeddings) joins layer 1."""
+    sizes = [in_dim, *hidden, out_dim]
+    net = list(zip(sizes[:-1], sizes[1:], strict=True))
+    if extra:
+        net[1] = (net[1][0] + extra, net[1][1])
+    return net
 
 
 class MatmulTimer:

@@ -14,7 +14,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RUN = HERE / "run.py"  # the entry point, which also runs the workers (`run.py worker-...`)
 RESULTS = HERE / "results"
-PRESETS = ("ddpg", "td3", "td3-3c", "td3-new-layers")
+PRESETS = ("ddpg", "td3", "td3-3c", "td3-new-layers", "td7")
 OBS_DIM, ACT_DIM = 24, 4  # BipedalWalker-v3
 BATCH = 256
 

@@ -11,6 +11,7 @@ from typing import Any
 from bound import update_vs_bound
 from common import PRESETS
 from endtoend import vs_sb3
+from sampling import sampling_table
 
 from td3lab.runfolder.files import atomic_write_text
 
@@ -60,7 +61,7 @@ def times(x: float | None) -> str:
 
 def markdown(r: dict[str, Any]) -> str:
     lines = [*header(r), *update_table(r), *bound_table(r), *end_to_end_table(r)]
-    lines += [*memory_table(r), *footer(r)]
+    lines += [*memory_table(r), *sampling_table(r), *footer(r)]
     return "\n".join(lines)
 
 

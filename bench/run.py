@@ -9,8 +9,9 @@ What it measures, in this order (docs/speed.md explains each number), a module e
    rate they bound: the time of one update's matrix products alone, at those rates
    (bound.py);
 2. updates/s of td3lab's update alone (`TD3Agent.update` on ready batches), for the ddpg,
-   td3, td3-3c and td3-new-layers presets in every precision/compile mode, with the
-   compile time apart from the steady-state rate (modes.py);
+   td3, td3-3c, td3-new-layers and td7 presets in every precision/compile mode, with the
+   compile time apart from the steady-state rate (modes.py; td7's batches are uniform: its
+   LAP sampling is the buffer's, measured in docs/td7.md);
 3. end-to-end environment steps/s of `td3lab train` on BipedalWalker-v3 once learning has
    started, in the default mode, the fastest mode and the fastest float32 mode
    (endtoend.py);
@@ -19,6 +20,7 @@ What it measures, in this order (docs/speed.md explains each number), a module e
    rounds that alternate with 3 (td3lab, SB3, td3lab, then the mirror image) (sb3.py);
 5. the resident memory of a process holding a full 1,000,000-transition BipedalWalker
    buffer while it trains, evaluates and writes a checkpoint (memory.py);
+6. ms per batch sampled from that buffer, uniform and with LAP's priorities (sampling.py);
 
 and prints the ratios td3lab/sb3 and td3lab/bound (report.py). Every measurement runs in
 its own process (`run.py worker-...`). Rates are the median over windows of about a second
@@ -52,6 +54,7 @@ from host import Neighbours, machine  # noqa: E402
 from memory import measure_memory, worker_rss  # noqa: E402
 from modes import fastest_modes, measure_updates, measured_modes, worker_update  # noqa: E402
 from report import ratios, write_results  # noqa: E402
+from sampling import worker_sampling  # noqa: E402
 
 from td3lab.train import allocator  # noqa: E402
 
@@ -150,12 +153,18 @@ def main() -> int:
     with phase(neighbours, "end_to_end", "end to end"):
         result["end_to_end"] = measure_end_to_end(a, runs, plain, env)
     result["memory"] = measure_memory(a, fastest, env)
+    with phase(neighbours, "sampling", "replay sampling"):
+        result["sampling"] = child(["worker-sampling", *a.worker_flags, *timing(a)], 300, env)
     result["ratios"] = ratios(result)
     result["machine"]["loadavg_end"] = os.getloadavg()
     result["neighbour_cores"] = neighbours
     result["wall_s"] = time.perf_counter() - started
     write_results(result, a.out)
     return 0
+
+
+def timing(a: argparse.Namespace) -> list[str]:
+    return ["--seconds", str(a.seconds), "--window", str(a.window)]
 
 
 def worker_main(argv: list[str]) -> int:
@@ -169,7 +178,12 @@ def worker_main(argv: list[str]) -> int:
     p.add_argument("--seconds", type=float, default=4.0)
     p.add_argument("--window", type=int, default=100)
     a = p.parse_args(argv)
-    fn = {"worker-matmul": worker_matmul, "worker-update": worker_update, "worker-rss": worker_rss}
+    fn = {
+        "worker-matmul": worker_matmul,
+        "worker-update": worker_update,
+        "worker-rss": worker_rss,
+        "worker-sampling": worker_sampling,
+    }
     print(json.dumps(fn[a.worker](a)))
     return 0
 

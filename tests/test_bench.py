@@ -46,6 +46,60 @@ def test_pooled_end_to_end_figure_is_the_median_of_all_rounds_windows():
     assert pooled([{"skipped": "why"}]) == {"skipped": "why"}
 
 
+@pytest.mark.parametrize("preset", ["ddpg", "td3", "td3-3c", "td3-new-layers", "td7"])
+def test_the_bounds_matrix_products_are_those_of_real_updates(preset):
+    """bench/bound.py's hand-listed products of one update are, shape for shape and count
+    for count, the batched products that `policy_delay` eager updates make."""
+    from collections import Counter
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from td3lab.algo.agent import TD3Agent
+    from td3lab.algo.td3 import Batch
+    from td3lab.config import resolve
+
+    bench_module()  # puts bench/ on the path
+    import bound
+    from common import ACT_DIM, BATCH, OBS_DIM
+
+    products = {torch.ops.aten.bmm.default: 0, torch.ops.aten.baddbmm.default: 1}
+
+    class Products(TorchDispatchMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.seen: Counter = Counter()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            assert func not in (torch.ops.aten.mm.default, torch.ops.aten.addmm.default)
+            if func in products:
+                x, w = args[products[func] : products[func] + 2]
+                self.seen[(x.shape[0], x.shape[1], x.shape[2], w.shape[2])] += 1
+            return func(*args, **(kwargs or {}))
+
+    cfg = resolve(algo=preset, sets=["precision='fp32'", "compile=false"])
+    torch.manual_seed(0)
+    agent = TD3Agent(cfg, OBS_DIM, ACT_DIM, torch.device("cpu"))
+
+    def batch() -> Batch:
+        return Batch(
+            torch.randn(BATCH, OBS_DIM), torch.rand(BATCH, ACT_DIM) * 2 - 1,
+            torch.randn(BATCH), torch.randn(BATCH, OBS_DIM), torch.zeros(BATCH),
+        )  # fmt: skip
+
+    d = cfg.policy_delay
+    agent.update(batch())
+    while agent.updates % d:  # the next update starts a round of d, the last its actor's
+        agent.update(batch())
+    traced = Products()
+    with traced:
+        for _ in range(d):
+            agent.update(batch())
+    listed: Counter = Counter()
+    for c in bound.update_matmuls(cfg, OBS_DIM, ACT_DIM):
+        listed[(c["m"], *c["shape"])] += round(c["per_update"] * d)
+    assert traced.seen == listed
+
+
 def test_bench_quick_mode_writes_its_results(tmp_path):
     r = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "run.py"), "--quick", "--out", str(tmp_path)],
@@ -58,7 +112,7 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
     (result_file,) = tmp_path.glob("*-quick.json")
     result = json.loads(result_file.read_text())
     assert result_file.with_suffix(".md").is_file()
-    assert set(result["update"]) == {"ddpg", "td3", "td3-3c", "td3-new-layers"}
+    assert set(result["update"]) == {"ddpg", "td3", "td3-3c", "td3-new-layers", "td7"}
     assert set(result["update"]["td3"]) == set(result["modes"])  # every mode, on td3
     for per_mode in result["update"].values():
         for u in per_mode.values():
@@ -82,5 +136,8 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
         assert all(len(v) == len(sb3["rounds"]) for v in each.values())
     for mem in result["memory"].values():
         assert mem["buffer_transitions"] == 1_000_000 and mem["peak_rss_bytes"] > 0
+    for name in ("uniform", "lap", "reference_one_level"):
+        assert result["sampling"][name]["median"] > 0
+    assert "LAP's extra time per update" in result_file.with_suffix(".md").read_text()
     assert "td3" in result["ratios"]["update_vs_bound"]
     assert "ratios td3lab/bound" in r.stdout
