@@ -21,12 +21,18 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """`--dist loadgroup` (`make test`) keeps an `xdist_group` on one worker by an `@group`
+    """The `slow` tests first, in their order: xdist hands out tests in this order, and a
+    minute-long test that starts last keeps one worker busy while the other waits (the
+    longest first: the classic remedy). A group's first test moves the whole group.
+    `-m "not slow"` leaves them out.
+
+    `--dist loadgroup` (`make test`) keeps an `xdist_group` on one worker by an `@group`
     suffix to each test's node id, which pytest-xdist 3.8 writes where pytest 9.2 no longer
     reads it (its node ids are structured: pytest-dev/pytest-xdist#1386). Unfixed, the
     groups spread over both workers, and each starts test_ray.py's Ray cluster and trains
     test_population.py's reference. So each xdist worker writes the suffix here, where
     pytest reads it, unless it is there already."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
     if not os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "loadgroup", 0):
         return
     try:

@@ -100,6 +100,7 @@ def test_the_bounds_matrix_products_are_those_of_real_updates(preset):
     assert traced.seen == listed
 
 
+@pytest.mark.slow
 def test_bench_quick_mode_writes_its_results(tmp_path):
     r = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "run.py"), "--quick", "--out", str(tmp_path)],

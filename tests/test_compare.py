@@ -424,6 +424,7 @@ def png_size(path: Path) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+@pytest.mark.slow
 def test_real_comparison_then_report(tmp_path: Path) -> None:
     """Two presets × two seeds on Pendulum-v1, a thousand steps each, then the report."""
     out = tmp_path / "paper"

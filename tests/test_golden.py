@@ -13,6 +13,7 @@ sys.path.insert(0, str(Path(__file__).parent / "golden"))
 import runs as golden  # noqa: E402
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(golden.RUNS))
 def test_fp32_eager_rows_are_the_recorded_ones(name, tmp_path):
     expected = golden.recorded("fp32-eager", name)

@@ -2,12 +2,14 @@
 
 import csv
 
+import pytest
 from conftest import PENDULUM_SMALL, evals
 
 from td3lab.config import resolve
 from td3lab.train.loop import Trainer
 
 
+@pytest.mark.slow
 def test_td3_learns_pendulum_within_15000_steps(tmp_path):
     cfg = resolve(algo="td3", env_id="Pendulum-v1", total_steps=15_000, sets=PENDULUM_SMALL)
     Trainer(cfg, tmp_path, progress=False).run()

@@ -258,6 +258,7 @@ def reference(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_a_killed_population_resumes_exactly(reference, tmp_path):
     """SIGKILL at a random moment after the members' checkpoints at step 1000, with the
     later members' checkpoints removed (as if the kill came between two members' writes):

@@ -353,6 +353,7 @@ def test_address_pointing_at_nothing_is_one_line_and_exit_2(tmp_path) -> None:
     assert time.monotonic() - started < 120
 
 
+@pytest.mark.slow
 def test_sweep_on_two_nodes_survives_ctrl_c_and_killed_tasks(cluster: Cluster, tmp_path) -> None:
     """The comparison of the issue: the same CSVs as the local backend, although the driver
     is interrupted once and two running tasks are killed (a Ray worker process, and a

@@ -33,6 +33,11 @@ LEARNING_MODES = [
                                              reason="bf16 is emulated on this CPU"))
     for m in OTHER_MODES
 ]  # fmt: skip
+# 15,000 steps of learning, per arithmetic: the compiled modes but the default (which
+# tests/test_learning.py runs). An eager mode learns no differently: every mode computes
+# fp32 eager's update to its tolerance (below), and tests/test_golden.py pins fp32 eager's
+# rows exactly, so its own 15,000 steps would test nothing more, at a minute each.
+LEARNING_COMPILED_MODES = [p for p in LEARNING_MODES if p.values[0][1]]
 COMPILER = compiler_missing(torch.device("cpu")) is None  # else compile=true runs eagerly
 # relative tolerance on gradients (Adam's first moments) and on logged statistics
 TOLERANCE = {"fp32": (1e-5, 1e-5), "bf16": (0.10, 0.02)}
@@ -238,8 +243,9 @@ def test_compiled_agents_in_one_process_each_run_their_own_graph():
 
 
 # ---------------------------------------------------------------- learning in each mode
-@pytest.mark.parametrize("mode", LEARNING_MODES, ids=mode_id)
-def test_td3_learns_pendulum_in_every_mode(tmp_path, mode):
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", LEARNING_COMPILED_MODES, ids=mode_id)
+def test_td3_learns_pendulum_in_every_compiled_mode(tmp_path, mode):
     # tests/test_learning.py runs the default mode; this is the same test in the others.
     cfg = resolve(
         algo="td3",

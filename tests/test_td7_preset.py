@@ -1,5 +1,6 @@
 """The td7 preset: the reference's values, and learning Pendulum-v1 with small networks."""
 
+import pytest
 from conftest import evals
 
 from td3lab.config import resolve
@@ -32,6 +33,7 @@ def test_the_td7_preset_is_every_part_with_the_reference_values():
     assert cfg.learning_starts == 25_000
 
 
+@pytest.mark.slow
 def test_td7_learns_pendulum_within_8000_steps(tmp_path):
     """Sooner than td3's 15,000 (test_learning.py): the kept policy swings up by about 6,000."""
     cfg = resolve(algo="td7", env_id="Pendulum-v1", total_steps=8_000, sets=TD7_PENDULUM_SMALL)
