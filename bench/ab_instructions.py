@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from common import ACT_DIM, BATCH, OBS_DIM, PRESETS, all_modes, mode_name  # noqa: E402
+from common import ACT_DIM, OBS_DIM, PRESETS, all_modes, mode_name  # noqa: E402
 
 
 def count(checkout: Path, preset: str, precision: str, compiled: bool, updates: int) -> int:
@@ -37,13 +37,19 @@ def count(checkout: Path, preset: str, precision: str, compiled: bool, updates: 
         ctl, ack = f"{tmp}/ctl", f"{tmp}/ack"
         os.mkfifo(ctl)
         os.mkfifo(ack)
-        cmd = [
-            "perf", "stat", "-x,", "-e", "instructions:u", "-D", "-1",
-            "--control", f"fifo:{ctl},{ack}", "-o", f"{tmp}/stat",
-            sys.executable, __file__, "--worker", preset, precision, str(compiled),
-            str(updates), ctl, ack,
-        ]  # fmt: skip
-        env = dict(os.environ, PYTHONPATH=str(checkout / "src"), OMP_NUM_THREADS="1")
+        worker = [__file__, "--worker", preset, precision, str(compiled), str(updates), ctl, ack]
+        control = ["-D", "-1", "--control", f"fifo:{ctl},{ack}"]  # counted between the fifo's words
+        return perf_instructions(checkout, worker, control, {"OMP_NUM_THREADS": "1"})
+
+
+def perf_instructions(
+    checkout: Path, args: list[str], perf_args: list[str], env: dict[str, str]
+) -> int:
+    """`perf stat`'s user-space instructions of `python ARGS` with `checkout`'s src."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = ["perf", "stat", "-x,", "-e", "instructions:u", *perf_args, "-o", f"{tmp}/stat",
+               sys.executable, *args]  # fmt: skip
+        env = dict(os.environ, PYTHONPATH=str(checkout / "src"), **env)
         subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=900)
         line = next(x for x in Path(f"{tmp}/stat").read_text().splitlines() if "instructions" in x)
         return int(line.split(",")[0])
@@ -60,14 +66,8 @@ def count_train(checkout: Path, steps: int, sets: list[str]) -> int:
     """Instructions (user space, the process and its children) of one `td3lab train`."""
     with tempfile.TemporaryDirectory() as tmp:
         extra = [x for kv in sets for x in ("--set", kv)]
-        cmd = [
-            "perf", "stat", "-x,", "-e", "instructions:u", "-o", f"{tmp}/stat", sys.executable,
-            "-m", "td3lab", *E2E, "--total-steps", str(steps), *extra, "--out", f"{tmp}/run",
-        ]  # fmt: skip
-        env = dict(os.environ, PYTHONPATH=str(checkout / "src"))
-        subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=900)
-        line = next(x for x in Path(f"{tmp}/stat").read_text().splitlines() if "instructions" in x)
-        return int(line.split(",")[0])
+        train = ["-m", "td3lab", *E2E, "--total-steps", str(steps), *extra, "--out", f"{tmp}/run"]
+        return perf_instructions(checkout, train, [], {})
 
 
 def end_to_end(a: argparse.Namespace) -> dict[str, float]:
@@ -81,11 +81,11 @@ def end_to_end(a: argparse.Namespace) -> dict[str, float]:
 
 def worker(preset: str, precision: str, compiled: str, updates: str, ctl: str, ack: str) -> None:
     import torch
+    from modes import ready_batches
 
     from td3lab.algo import fast
     from td3lab.algo.agent import TD3Agent
     from td3lab.config import resolve
-    from td3lab.train.buffer import ReplayBuffer
 
     device = torch.device("cpu")
     fast.prepare_process(device)
@@ -93,12 +93,7 @@ def worker(preset: str, precision: str, compiled: str, updates: str, ctl: str, a
     cfg = resolve(algo=preset, sets=sets)
     torch.manual_seed(0)
     agent = TD3Agent(cfg, OBS_DIM, ACT_DIM, device)
-    buffer = ReplayBuffer(10_000, OBS_DIM, ACT_DIM, device, seed=1)
-    for field in buffer.fields():
-        field.copy_(torch.rand(field.shape) * 2 - 1)
-    buffer.terminated.zero_()
-    buffer.size = buffer.capacity
-    batches = [buffer.sample(BATCH) for _ in range(32)]
+    batches = ready_batches(device)
     for i in range(50):  # the compilation of both stages, then a warm-up
         agent.update(batches[i % 32])
 

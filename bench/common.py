@@ -7,6 +7,8 @@ import json
 import statistics
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +63,22 @@ def windows(marks: list[tuple[float, float]]) -> list[float]:
         for (n0, t0), (n1, t1) in zip(marks[:-1], marks[1:], strict=True)
         if t1 > t0
     ]
+
+
+def windowed_rate(
+    fn: Callable[[int], None], seconds: float, window: int, sync: Callable[[], None]
+) -> tuple[int, dict[str, Any]]:
+    """Calls of `fn(i)` per second, for about `seconds`: the number of calls, and the median
+    and best of windows of `window` calls (`sync` waits for the device at each window's end)."""
+    marks = [(0, time.perf_counter())]
+    n, deadline = 0, time.perf_counter() + seconds
+    while time.perf_counter() < deadline:
+        for _ in range(window):
+            fn(n)
+            n += 1
+        sync()
+        marks.append((n, time.perf_counter()))
+    return n, rate_summary(windows(marks))
 
 
 def rate_summary(rates: list[float]) -> dict[str, Any]:

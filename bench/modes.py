@@ -18,8 +18,7 @@ from common import (
     compile_flag,
     mode_name,
     native_bf16,
-    rate_summary,
-    windows,
+    windowed_rate,
 )
 
 
@@ -78,14 +77,7 @@ def worker_update(a: argparse.Namespace) -> dict[str, Any]:
     for i in range(5 if a.quick else 100):
         agent.update(batches[i % 32])
     sync()
-    marks = [(0, time.perf_counter())]
-    n, deadline = 0, time.perf_counter() + a.seconds
-    while time.perf_counter() < deadline:
-        for _ in range(a.window):
-            agent.update(batches[n % 32])
-            n += 1
-        sync()
-        marks.append((n, time.perf_counter()))
+    n, rates = windowed_rate(lambda i: agent.update(batches[i % 32]), a.seconds, a.window, sync)
     return {
         "preset": a.preset,
         "mode": mode_name(a.precision, a.compile == "true"),
@@ -93,7 +85,7 @@ def worker_update(a: argparse.Namespace) -> dict[str, Any]:
         "compile_s": agent.compile_seconds,
         "first_two_updates_s": first_two,
         "updates": n,
-        "updates_per_s": rate_summary(windows(marks)),
+        "updates_per_s": rates,
         "threads": torch.get_num_threads(),
     }
 

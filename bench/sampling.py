@@ -7,10 +7,9 @@ process (`run.py worker-sampling`)."""
 from __future__ import annotations
 
 import argparse
-import time
 from typing import Any
 
-from common import ACT_DIM, BATCH, OBS_DIM, rate_summary, windows
+from common import ACT_DIM, BATCH, OBS_DIM, windowed_rate
 
 
 def worker_sampling(a: argparse.Namespace) -> dict[str, Any]:
@@ -66,15 +65,7 @@ def batches_per_s(fn: Any, a: argparse.Namespace, device: Any) -> dict[str, Any]
     for _ in range(10):
         fn()
     sync()
-    marks = [(0, time.perf_counter())]
-    count, deadline = 0, time.perf_counter() + a.seconds
-    while time.perf_counter() < deadline:
-        for _ in range(a.window):
-            fn()
-        count += a.window
-        sync()
-        marks.append((count, time.perf_counter()))
-    return rate_summary(windows(marks))
+    return windowed_rate(lambda i: fn(), a.seconds, a.window, sync)[1]
 
 
 def sampling_table(r: dict[str, Any]) -> list[str]:
