@@ -93,13 +93,14 @@ def worker_update(a: argparse.Namespace) -> dict[str, Any]:
 def measure_updates(
     a: argparse.Namespace, modes: list[tuple[str, bool]], env: dict[str, str]
 ) -> dict[str, Any]:
-    """Every preset in every mode, one worker process each (quick: every mode on td3,
-    every preset in fp32 eager); {preset: {mode: result}}."""
+    """Every preset in every mode, one worker process each (quick: every mode on td3, and
+    td7, whose update has stages of its own, in fp32 eager); {preset: {mode: result}}."""
     update: dict[str, Any] = {}
     for preset in PRESETS:
         for precision, compiled in modes:
-            if a.quick and preset != "td3" and (precision, compiled) != ("fp32", False):
-                continue  # quick: every mode on td3, every preset in fp32 eager
+            quick_td7 = (preset, precision, compiled) == ("td7", "fp32", False)
+            if a.quick and preset != "td3" and not quick_td7:
+                continue  # the other presets' updates are td3's code with other sizes
             args = ["worker-update", "--preset", preset, "--precision", precision]
             args += ["--compile", compile_flag(compiled), "--seconds", str(a.seconds)]
             args += ["--window", str(a.window), *a.worker_flags]

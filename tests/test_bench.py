@@ -113,14 +113,16 @@ def test_bench_quick_mode_writes_its_results(tmp_path):
     (result_file,) = tmp_path.glob("*-quick.json")
     result = json.loads(result_file.read_text())
     assert result_file.with_suffix(".md").is_file()
-    assert set(result["update"]) == {"ddpg", "td3", "td3-3c", "td3-new-layers", "td7"}
+    assert set(result["update"]) == {"td3", "td7"}  # quick: td3 in every mode, td7 in one
     assert set(result["update"]["td3"]) == set(result["modes"])  # every mode, on td3
     for per_mode in result["update"].values():
         for u in per_mode.values():
             assert u["updates"] > 0 and u["updates_per_s"]["median"] > 0
             # no silent eager fallback where a compiler is present
             assert u["compiled"] == (u["mode"].endswith("compile") and COMPILER)
-    for preset in result["update"]:
+    presets = {"ddpg", "td3", "td3-3c", "td3-new-layers", "td7"}
+    assert presets <= set(result["matmul"])  # every preset's bound, measured or not
+    for preset in presets:
         for precision in ("fp32", "bf16"):
             assert result["matmul"][preset][precision]["bound_updates_per_s"] > 0
     runs = result["end_to_end"]["td3lab"]

@@ -6,11 +6,13 @@ from conftest import evals
 from td3lab.config import resolve
 from td3lab.train.loop import Trainer
 
-# Small networks and a short random phase; everything else is the preset's.
+# Small networks, batches of 128 and a short random phase; everything else is the preset's.
+# The smallest that learns on seeds 0-3 (docs/development.md, "The test suite's time").
 TD7_PENDULUM_SMALL = [
     "network.hidden=[64,64,64]",
     "sale_dim=64",
     "sale_hidden=[64,64]",
+    "batch_size=128",
     "learning_starts=1000",
     "buffer_size=20000",
     "eval_every=2000",
