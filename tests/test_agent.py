@@ -280,7 +280,8 @@ def test_an_update_with_target_critics_uses_the_subset():
 
 
 def test_an_elu_actor_acts_as_its_policy_forward_and_critics_take_their_own_activation():
-    from td3lab.algo.networks import Actor, Critics, PolicyLayer, policy_forward, policy_layers
+    from td3lab.algo.inference import PolicyLayer, policy_forward, policy_layers
+    from td3lab.algo.networks import Actor, Critics
     from td3lab.config import NetworkConfig
 
     spec = NetworkConfig(hidden=[8, 8], activation="elu", critic_activation="relu")

@@ -97,30 +97,28 @@ class TD3Agent:
         # fp32 or bf16
         self.precision = fast.resolve_precision(precision or cfg.precision, self.device)
         self._act = build.acting(self.actor, cfg.network, self.device, self.acting_encoder)
-        # TD7's kept policy (policy checkpoints): copies of the modules the agent acts with,
-        # which `keep_policy` overwrites in place and evaluation acts with.
-        self.kept: dict[str, nn.Module] = {}
-        if cfg.policy_checkpoints:
-            self.kept = {name: copy.deepcopy(m) for name, m in self.policy_modules().items()}
-        self.network_names += tuple(f"kept_{name}" for name in self.kept)
-        self._act_kept = (
-            build.acting(
-                self.kept["actor"], cfg.network, self.device, self.kept.get("fixed_encoder")
-            )
-            if self.kept
-            else None
-        )
+        self._init_kept_policy()
         self._compiled = build.compiled(cfg.compile if compile is None else compile, self.device)
-        self._minimize_critics = fast.backward_in_forward_dtypes(
-            td3.minimize_with(self.critic_optimizer), self.precision
-        )
-        self._minimize_actor = fast.backward_in_forward_dtypes(
-            td3.minimize_with(self.actor_optimizer), self.precision
-        )
+        self._minimize_critics = self._minimizer(self.critic_optimizer)
+        self._minimize_actor = self._minimizer(self.actor_optimizer)
         if self.encoders is not None:
-            self._minimize_encoder = fast.backward_in_forward_dtypes(
-                td3.minimize_with(self.encoder_optimizer), self.precision
-            )
+            self._minimize_encoder = self._minimizer(self.encoder_optimizer)
+
+    def _init_kept_policy(self) -> None:
+        """TD7's kept policy (policy checkpoints): copies of the modules the agent acts
+        with, which `keep_policy` overwrites in place and evaluation acts with."""
+        self.kept: dict[str, nn.Module] = {}
+        self._act_kept = None
+        if not self.cfg.policy_checkpoints:
+            return
+        self.kept = {name: copy.deepcopy(m) for name, m in self.policy_modules().items()}
+        self.network_names += tuple(f"kept_{name}" for name in self.kept)
+        encoder = self.kept.get("fixed_encoder")
+        self._act_kept = build.acting(self.kept["actor"], self.cfg.network, self.device, encoder)
+
+    def _minimizer(self, optimizer: torch.optim.Optimizer) -> td3.Minimize:
+        """The eager reference's optimizer step, its backward in the forward's dtypes."""
+        return fast.backward_in_forward_dtypes(td3.minimize_with(optimizer), self.precision)
 
     @property
     def acting_encoder(self) -> nn.Module | None:

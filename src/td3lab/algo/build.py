@@ -13,15 +13,8 @@ from typing import NamedTuple
 import torch
 
 from td3lab.algo import fast, td3
-from td3lab.algo.networks import (
-    Actor,
-    Critics,
-    Encoder,
-    SaleActor,
-    SaleCritics,
-    policy_layers,
-    sale_layers,
-)
+from td3lab.algo.inference import policy_layers, sale_layers
+from td3lab.algo.networks import Actor, Critics, Encoder, SaleActor, SaleCritics
 from td3lab.config import Config, NetworkConfig
 from td3lab.text import warn_once
 

@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 from td3lab.algo import td3
-from td3lab.algo.networks import Encoder, PolicyLayer, SaleLayers, policy_forward
+from td3lab.algo.inference import PolicyLayer, SaleLayers, policy_forward
+from td3lab.algo.networks import Encoder
 from td3lab.config import NetworkConfig
 
 
@@ -84,12 +85,12 @@ def backward_in_forward_dtypes(minimize: td3.Minimize, precision: str) -> td3.Mi
 class NumpyPolicy:
     """The actor for one observation on a CPU, in NumPy, on views of the actor's memory:
     acting is one observation at a time, where PyTorch's per-operator dispatch is most of
-    the cost. The same forward as every other acting path (`networks.policy_forward`)."""
+    the cost. The same forward as every other acting path (`inference.policy_forward`)."""
 
     def __init__(
         self, layers: list[PolicyLayer], spec: NetworkConfig, sale: SaleLayers | None = None
     ) -> None:
-        """`layers`: `networks.policy_layers` of an actor on the CPU; `sale`: its encoder's."""
+        """`layers`: `inference.policy_layers` of an actor on the CPU; `sale`: its encoder's."""
         self.layers = _numpy_layers(layers)
         self.sale = None if sale is None else SaleLayers(_numpy_layers(sale.zs), sale.spec)
         self.spec = spec

@@ -11,7 +11,7 @@ import torch
 
 from td3lab.algo import fast
 from td3lab.algo.agent import TD3Agent
-from td3lab.algo.networks import encoder_layers, policy_layers
+from td3lab.algo.inference import encoder_layers, policy_layers
 from td3lab.config import Config, from_dict
 from td3lab.errors import StateError, UsageError
 from td3lab.runfolder import checkpoint as ckpt
@@ -116,46 +116,13 @@ def load_exported(
     the JSON spec beside them). It has no trained critics: `agent.has_critics` is False."""
     loaded = ckpt.read(path, formats=(ckpt.EXPORT_FORMAT,))
     spec_path = path.with_suffix(".json")
-    try:
-        spec = json.loads(spec_path.read_text())
-    except (OSError, ValueError):
-        raise UsageError(f"{path} is an exported policy without its spec {spec_path}") from None
-    if not isinstance(spec, dict) or spec.get("format") != ckpt.EXPORT_FORMAT:
-        raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy")
-    try:
-        network = {k: spec[k] for k in ("hidden", "activation", "batch_norm")}
-        if spec["activation"] == "leaky_relu":
-            network["leaky_relu_slope"] = spec["leaky_relu_slope"]
-        values = {"env_id": spec["env_id"], "network": network, "n_critics": 1}
-        sale = spec.get("sale")  # SALE's z_s encoder (docs/td7.md), where the policy has one
-        if sale is not None:
-            values |= {
-                "sale": True,
-                "sale_dim": sale["dim"],
-                "sale_hidden": sale["hidden"],
-                "sale_activation": sale["activation"],
-            }
-    except (KeyError, TypeError):
-        raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy") from None
-    cfg = from_dict({**values, "compile": False, "precision": "fp32"})
+    cfg = _exported_config(path, spec_path)
     env_id_from_file(cfg.env_id, spec_path, env_id)
     obs_dim, act_dim = _dims(cfg.env_id)
     t = loaded.tensors
     # The spec's layers against the file's tensors before anything is allocated for them:
     # the exact names, float32, each of its layer's shape, finite.
-    sizes = [obs_dim, *cfg.network.hidden, act_dim]
-    fan_ins = list(sizes[:-1])
-    if cfg.sale:  # the actor's layer 1 also takes z_s
-        fan_ins[1] += cfg.sale_dim
-    shapes = {}
-    for i, (n_in, n_out) in enumerate(zip(fan_ins, sizes[1:], strict=True)):
-        shapes |= {f"{i}.weight": (n_out, n_in), f"{i}.bias": (n_out,)}
-        if cfg.network.batch_norm and i < len(cfg.network.hidden):
-            shapes |= {f"{i}.{name}": (n_out,) for name in NORM}
-    if cfg.sale:
-        zs_sizes = [obs_dim, *cfg.sale_hidden, cfg.sale_dim]
-        for i, (n_in, n_out) in enumerate(zip(zs_sizes[:-1], zs_sizes[1:], strict=True)):
-            shapes |= {f"zs.{i}.weight": (n_out, n_in), f"zs.{i}.bias": (n_out,)}
+    shapes = _exported_shapes(cfg, obs_dim, act_dim)
     if set(t) != set(shapes):
         raise UsageError(f"{path} does not hold the tensors {spec_path} and {cfg.env_id} need")
     for key, shape in shapes.items():
@@ -179,6 +146,51 @@ def load_exported(
                 layer.bias.copy_(t[f"zs.{i}.bias"])
     agent.has_critics = False
     return cfg, agent, loaded
+
+
+def _exported_config(path: Path, spec_path: Path) -> Config:
+    """The config in the JSON spec of the exported policy `path`: its environment and
+    networks."""
+    try:
+        spec = json.loads(spec_path.read_text())
+    except (OSError, ValueError):
+        raise UsageError(f"{path} is an exported policy without its spec {spec_path}") from None
+    if not isinstance(spec, dict) or spec.get("format") != ckpt.EXPORT_FORMAT:
+        raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy")
+    try:
+        network = {k: spec[k] for k in ("hidden", "activation", "batch_norm")}
+        if spec["activation"] == "leaky_relu":
+            network["leaky_relu_slope"] = spec["leaky_relu_slope"]
+        values = {"env_id": spec["env_id"], "network": network, "n_critics": 1}
+        sale = spec.get("sale")  # SALE's z_s encoder (docs/td7.md), where the policy has one
+        if sale is not None:
+            values |= {
+                "sale": True,
+                "sale_dim": sale["dim"],
+                "sale_hidden": sale["hidden"],
+                "sale_activation": sale["activation"],
+            }
+    except (KeyError, TypeError):
+        raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy") from None
+    return from_dict({**values, "compile": False, "precision": "fp32"})
+
+
+def _exported_shapes(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, tuple[int, ...]]:
+    """Every tensor an exported policy of `cfg` holds, by name, with its shape."""
+    sizes = [obs_dim, *cfg.network.hidden, act_dim]
+    fan_ins = list(sizes[:-1])
+    if cfg.sale:  # the actor's layer 1 also takes z_s
+        fan_ins[1] += cfg.sale_dim
+    shapes: dict[str, tuple[int, ...]] = {}
+    for i, (n_in, n_out) in enumerate(zip(fan_ins, sizes[1:], strict=True)):
+        shapes |= {f"{i}.weight": (n_out, n_in), f"{i}.bias": (n_out,)}
+        if cfg.network.batch_norm and i < len(cfg.network.hidden):
+            shapes |= {f"{i}.{name}": (n_out,) for name in NORM}
+    if cfg.sale:
+        zs_sizes = [obs_dim, *cfg.sale_hidden, cfg.sale_dim]
+        for i, (n_in, n_out) in enumerate(zip(zs_sizes[:-1], zs_sizes[1:], strict=True)):
+            shapes |= {f"zs.{i}.weight": (n_out, n_in), f"zs.{i}.bias": (n_out,)}
+    return shapes
 
 
 # An exported hidden layer's batch norm, in the order of `PolicyLayer.norm`.
