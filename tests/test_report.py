@@ -83,7 +83,7 @@ def write_run(
         folder / "train.csv",
         LOGS["train"],
         [
-            [s, s, 1.0, -1.0, 10.0, 0.5 if n_critics > 1 else "", 100.0, wall[s // EP_LEN - 1]]
+            [s, s, 1.0, -1.0, 10.0, 0.5 if n_critics > 1 else "", "", 100.0, wall[s // EP_LEN - 1]]
             for s in range(EVAL_EVERY, n * EP_LEN + 1, EVAL_EVERY)
         ],
     )

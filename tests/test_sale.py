@@ -291,6 +291,7 @@ def test_one_update_is_the_references():
     torch.testing.assert_close(ours_encoder_loss, encoder_loss.detach())
     torch.testing.assert_close(sums[0].float(), critic_loss.detach())
     torch.testing.assert_close(sums[3].float(), actor_loss.detach())
+    torch.testing.assert_close(sums[4].float(), encoder_loss.detach())  # train.csv's
     # and the weights each step left
     tol = {"atol": 1e-6, "rtol": 1e-5}
     for ref_lin, w, bias in zip([enc.zs1, enc.zs2, enc.zs3], agent.encoder.zs_net.weights,
@@ -462,6 +463,42 @@ def tiny_run(out, *sets):
     t = Trainer(cfg, out, progress=False)
     t.run()
     return t
+
+
+def test_the_encoder_loss_is_logged_and_a_checkpoint_from_before_it_resumes(tmp_path):
+    """train.csv's encoder_loss: SALE's loss, empty without SALE. A checkpoint written
+    before the column (update statistics of 4 sums) resumes with every other value as
+    an uninterrupted run's, and an empty encoder_loss in the row whose sum it lacked."""
+    from test_hardening import rewrite
+    from test_speed_modes import rows
+
+    from td3lab.runfolder import layout
+    from td3lab.train.loop import Trainer
+
+    tiny_run(tmp_path / "full")
+    full = rows(tmp_path / "full" / "train.csv")
+    assert all(float(r["encoder_loss"]) > 0 for r in full)
+    tiny_run(tmp_path / "plain", "sale=false")
+    plain = rows(tmp_path / "plain" / "train.csv")
+    assert plain and all(r["encoder_loss"] == "" for r in plain)
+
+    cut = tmp_path / "cut"
+    tiny_run(cut)
+    first, *later = layout.list_checkpoints(cut)
+    for path in later:
+        path.unlink()
+
+    def old_sums(t):
+        t["agent/stats/sums"] = t["agent/stats/sums"][:4].clone()
+
+    rewrite(first, tensors=old_sums)
+    Trainer.resume(cut, progress=False).run()
+    got = rows(cut / "train.csv")
+    step = int(first.name[5:14])
+    lacking = min(int(r["step"]) for r in got if int(r["step"]) > step)
+    for g, w in zip(got, full, strict=True):
+        assert g["encoder_loss"] == ("" if int(g["step"]) == lacking else w["encoder_loss"])
+        assert {**g, "encoder_loss": ""} == {**w, "encoder_loss": ""}
 
 
 def test_a_sale_run_resumes_exactly_and_its_files_and_export_act_as_it(tmp_path):

@@ -228,7 +228,9 @@ class TD3Agent:
         sums = self.stats.sums
         with fast.autocast(self.precision, self.device):
             if self.encoders is not None:
-                td3.update_encoder(self.encoder, batch, self._minimize_encoder)
+                encoder_loss = td3.update_encoder(self.encoder, batch, self._minimize_encoder)
+                with torch.no_grad():
+                    sums[4] += encoder_loss
             stats, priorities = td3.update_critics(
                 self.nets, self.cfg, batch, noise, self._minimize_critics, members,
                 self.value_clip,

@@ -20,7 +20,7 @@ class UpdateStats:
     """Sums of update statistics kept on the device, read once per `log_every` updates,
     so that the update itself never waits for a `.item()`."""
 
-    FIELDS = ("critic_loss", "q_mean", "critic_disagreement", "actor_loss")
+    FIELDS = ("critic_loss", "q_mean", "critic_disagreement", "actor_loss", "encoder_loss")
 
     def __init__(self, device: torch.device) -> None:
         self.device = device
@@ -32,8 +32,10 @@ class UpdateStats:
         self.sums.zero_()
         self.n_critic = 0
         self.n_actor = 0
+        # A checkpoint from before encoder_loss was kept lacks its sum since the last row.
+        self.encoder_unknown = False
 
-    def read(self, n_critics: int) -> dict[str, float | None]:
+    def read(self, n_critics: int, sale: bool = False) -> dict[str, float | None]:
         s = self.sums.tolist()
         nc, na = max(self.n_critic, 1), self.n_actor
         out = {
@@ -41,6 +43,7 @@ class UpdateStats:
             "actor_loss": s[3] / na if na else None,
             "q_mean": s[1] / nc,
             "critic_disagreement": s[2] / nc if n_critics > 1 else None,
+            "encoder_loss": s[4] / nc if sale and not self.encoder_unknown else None,
         }
         self.reset()
         return out
@@ -57,11 +60,20 @@ class UpdateStats:
         got = (state["n_critic"], state["n_actor"])
         need(all(is_count(x) for x in got) and got == want,
               f"update statistics count {list(got)}, not {list(want)}")  # fmt: skip
-        check_tensor(state["sums"], self.sums, "update statistics")
+        sums = state["sums"]
+        if isinstance(sums, torch.Tensor) and tuple(sums.shape) == (len(self.FIELDS) - 1,):
+            sums = self._padded(sums)  # written before encoder_loss
+        check_tensor(sums, self.sums, "update statistics")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.sums.copy_(state["sums"])
+        sums = state["sums"]
+        old = tuple(sums.shape) == (len(self.FIELDS) - 1,)
+        self.sums.copy_(self._padded(sums) if old else sums)
         self.n_critic, self.n_actor = state["n_critic"], state["n_actor"]
+        self.encoder_unknown = old and self.n_critic > 0
+
+    def _padded(self, sums: torch.Tensor) -> torch.Tensor:
+        return torch.cat([sums, sums.new_zeros(1)])
 
 
 VALUE_CLIP = ("lo", "hi", "vmax", "vmin")

@@ -221,14 +221,16 @@ def critic_stage(
     clip: td3.ValueClip | None = None,
     sale: tuple[Encoder, AdamState] | None = None,
 ) -> torch.Tensor | None:
-    """A critic-only update, from the batch to the new weights and the logged sums (`[4]`,
-    or `[K, 4]` for K agents); with `sale` (the trained encoder and its Adam), the
-    encoder's step first. Returns LAP's priorities (`td3.update_critics`)."""
+    """A critic-only update, from the batch to the new weights and the logged sums (`[5]`,
+    or `[K, 5]` for K agents: `UpdateStats.FIELDS`); with `sale` (the trained encoder and
+    its Adam), the encoder's step first. Returns LAP's priorities (`td3.update_critics`)."""
     if sale is not None:
         encoder, encoder_adam = sale
         minimize = backward_in_forward_dtypes(adam_minimize(encoder_adam), precision)
         with autocast(precision, batch.obs.device):
-            td3.update_encoder(encoder, batch, minimize)
+            encoder_loss = td3.update_encoder(encoder, batch, minimize)
+        with torch.no_grad():
+            sums[..., 4] += encoder_loss
     minimize = backward_in_forward_dtypes(adam_minimize(critic_adam), precision)
     with autocast(precision, batch.obs.device):
         stats, priority = td3.update_critics(nets, cfg, batch, noise, minimize, members, clip)

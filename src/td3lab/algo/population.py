@@ -132,7 +132,8 @@ class PopulationAgent:
         self.target_updated = False
         self.smoothing = any(c.target_policy_noise > 0 for c in configs)
         self.updates = first.updates
-        self.sums = torch.zeros((self.k, 4), dtype=torch.float64, device=self.device)
+        fields = len(first.stats.FIELDS)
+        self.sums = torch.zeros((self.k, fields), dtype=torch.float64, device=self.device)
         for i, agent in enumerate(self.agents):
             self.read_member(i)
             self.sums[i] = agent.stats.sums

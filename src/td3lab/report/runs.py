@@ -21,7 +21,7 @@ _NOT_GRID = {"seed", "algo"}
 # Columns a row may leave empty (one critic; no actor update yet), which read as NaN.
 # Columns added to a log after runs were written without them: a run folder from before
 # has none (read as NaN), or empty cells in the rows it wrote before it resumed.
-_ADDED_LATER = {"truncated_fraction"}
+_ADDED_LATER = {"truncated_fraction", "encoder_loss"}
 _MAY_BE_EMPTY = {"actor_loss", "critic_disagreement", *_ADDED_LATER}
 
 

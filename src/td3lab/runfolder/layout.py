@@ -40,7 +40,7 @@ LOGS: dict[str, list[str]] = {
     ],
     "train": [
         "step", "updates", "critic_loss", "actor_loss", "q_mean", "critic_disagreement",
-        "updates_per_s", "wall_time",
+        "encoder_loss", "updates_per_s", "wall_time",
     ],
 }  # fmt: skip
 # What training writes into a run folder, and nothing else may (`runfolder.paths`): its

@@ -183,7 +183,7 @@ class Member:
         row = {
             "step": step,
             "updates": agent.updates,
-            **agent.stats.read(self.cfg.n_critics),
+            **agent.stats.read(self.cfg.n_critics, self.cfg.sale),
             "updates_per_s": (agent.updates - last_updates) / (now - last_time),
             "wall_time": self.wall_time(),
         }
