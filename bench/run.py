@@ -64,7 +64,9 @@ __all__ = ["end_to_end_schedule", "main", "pooled", "worker_main"]  # tests/test
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description="td3lab's speed benchmark (see docs/speed.md)")
     p.add_argument(
-        "--quick", action="store_true", help="every code path, a few dozen updates per measurement"
+        "--quick",
+        action="store_true",
+        help="every code path briefly: td3 in every mode, td7 in fp32 eager",
     )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
