@@ -114,7 +114,9 @@ def main() -> None:
     p.add_argument("--before", type=Path, required=True, help="the old checkout's root")
     p.add_argument("--after", type=Path, required=True, help="the new checkout's root")
     p.add_argument("--updates", type=int, default=500)
-    p.add_argument("--presets", nargs="*", default=[p for p in PRESETS if p != "td7"])
+    p.add_argument(
+        "--presets", nargs="*", choices=PRESETS, default=[p for p in PRESETS if p != "td7"]
+    )
     p.add_argument("--end-to-end", action="store_true", help="whole td3lab train runs")
     p.add_argument("--set", action="append", default=[], help="KEY=VALUE, --end-to-end")
     a = p.parse_args()
