@@ -442,6 +442,7 @@ def test_the_report_summarises_each_member_and_the_job(reference, tmp_path):
 
     from td3lab.cli import main
     from td3lab.runfolder import layout
+    from td3lab.train.runinfo import device_kind
 
     out = tmp_path / "report"
     assert main(["report", str(reference), "--out", str(out), "--bootstrap", "100"]) == 0
@@ -461,6 +462,7 @@ def test_the_report_summarises_each_member_and_the_job(reference, tmp_path):
         assert r["first_step_at_threshold"] == "" and r["threshold"] == ""  # no threshold
         status = layout.read_status(reference / name)
         assert r["td3lab_commit"] == (status.get("td3lab_commit") or "")
+        assert r["device_kind"] == status.get("device_kind") == device_kind(torch.device("cpu"))
         assert int(r["cpu_cores"]) >= 1
         walls.append(float(r["wall_time_s"]))
     summary = json.loads((out / "summary.json").read_text())

@@ -696,6 +696,7 @@ MISTYPED_STATUS = [
     ("cpu_cores", -1e999, "cpu_cores"),
     ("population", [{"a": 1}], None),
     ("device_name", [1], "device_name"),
+    ("device_kind", 17, "device_kind"),
     ("compiled", "yes", "compiled"),
     ("status", {"a": 1}, "status"),
 ]

@@ -32,8 +32,8 @@ COLUMNS = (
     "final_eval_truncated_fraction", "truncated_fraction_last_20pct", "stands",
     "train_return_last_100", "train_episodes", "threshold", "first_step_at_threshold",
     "collapses", "largest_drop", "wall_time_s", "steps_per_s", "updates_per_s", "device",
-    "device_name", "cpu_cores", "precision", "compiled", "population", "torch_version",
-    "td3lab_version", "td3lab_commit",
+    "device_name", "device_kind", "cpu_cores", "precision", "compiled", "population",
+    "torch_version", "td3lab_version", "td3lab_commit",
 )  # fmt: skip
 
 
@@ -74,6 +74,7 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float
         "updates_per_s": _f(m.updates_per_s),
         "device": status.text("device"),
         "device_name": status.text("device_name"),
+        "device_kind": _kinds(status),
         "cpu_cores": status.count("cpu_cores"),
         "precision": status.text("precision"),
         "compiled": status.flag("compiled"),
@@ -163,7 +164,15 @@ def _distinct(rows: list[dict[str, Any]], key: str) -> list[Any]:
 
 
 def _machine(row: dict[str, Any]) -> dict[str, Any]:
-    return {k: row[k] for k in ("device", "device_name", "cpu_cores")}
+    return {k: row[k] for k in ("device", "device_name", "device_kind", "cpu_cores")}
+
+
+def _kinds(status: layout.Status) -> str | None:
+    """Every device kind that trained the run, first to last ("A + B" where it moved)."""
+    kinds = status.get("device_kinds")
+    if isinstance(kinds, list) and kinds and all(isinstance(k, str) for k in kinds):
+        return " + ".join(kinds)
+    return status.text("device_kind")
 
 
 def _f(x: Any) -> float | None:

@@ -56,6 +56,10 @@ def write_status(
 ) -> None:
     """run.json: the run's status, its counters and what it trains with."""
     best = counters.best_eval
+    kind = device_kind(device)
+    kinds = [] if resumed_from is None else _kinds_so_far(out)
+    if kind is not None and kind not in kinds:
+        kinds.append(kind)
     layout.write_status(
         out,
         {
@@ -73,6 +77,8 @@ def write_status(
             "updates_per_s": agent.updates / wall if wall > 0 else None,
             "device": str(device),
             "device_name": _device_name(device),
+            "device_kind": kind,
+            "device_kinds": kinds,  # every kind that trained it, first to last
             "threads": torch.get_num_threads(),
             "allocator": allocator.current(),
             "precision": agent.precision,
@@ -104,6 +110,45 @@ def _device_name(device: torch.device) -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+# The vector instructions that decide how float32 and bfloat16 products round here.
+_ISA = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+CPUINFO = "/proc/cpuinfo"
+
+
+def device_kind(device: torch.device) -> str | None:
+    """What makes two machines train a seed alike: for a CPU its vendor, family, model and
+    vector instructions ("AuthenticAMD family 25 model 17: avx2 avx512f avx512_bf16"), for
+    a GPU its compute capability; None where /proc/cpuinfo cannot be read."""
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        return f"compute capability {major}.{minor}"
+    found: dict[str, str] = {}
+    try:
+        with open(CPUINFO) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("vendor_id", "cpu family", "model", "flags") and key not in found:
+                    found[key] = value.strip()
+    except OSError:
+        return None
+    if not found:
+        return None
+    isa = [x for x in _ISA if x in found.get("flags", "").split()]
+    ids = f"{found.get('vendor_id', 'cpu')} family {found.get('cpu family', '?')}"
+    return f"{ids} model {found.get('model', '?')}: {' '.join(isa) or 'no AVX2'}"
+
+
+def _kinds_so_far(out: Path) -> list[str]:
+    """The device kinds the run's run.json lists, where that is a short list of strings
+    (a stranger's file may hold anything: then none)."""
+    kinds = layout.read_status(out).get("device_kinds")
+    if isinstance(kinds, list) and len(kinds) <= 100:
+        if all(isinstance(k, str) and 0 < len(k) <= 200 for k in kinds):
+            return list(dict.fromkeys(kinds))
+    return []
 
 
 def _cpu_cores() -> int:
