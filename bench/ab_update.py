@@ -43,7 +43,9 @@ def main() -> None:
     p.add_argument("--after", type=Path, required=True, help="the new checkout's root")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--seconds", type=float, default=2.0, help="measurement per process")
-    p.add_argument("--presets", nargs="*", default=[p for p in PRESETS if p != "td7"])
+    p.add_argument(
+        "--presets", nargs="*", choices=PRESETS, default=[p for p in PRESETS if p != "td7"]
+    )
     a = p.parse_args()
     cases = [(pr, m) for pr in a.presets for m in all_modes()]
     rates: dict[str, dict[str, list[float]]] = {}
