@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from common import ACT_DIM, OBS_DIM, PRESETS, all_modes, mode_name  # noqa: E402
+from common import ACT_DIM, OBS_DIM, ab_arguments, all_modes, mode_name  # noqa: E402
 
 
 def count(checkout: Path, preset: str, precision: str, compiled: bool, updates: int) -> int:
@@ -111,12 +111,8 @@ def worker(preset: str, precision: str, compiled: str, updates: str, ctl: str, a
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--before", type=Path, required=True, help="the old checkout's root")
-    p.add_argument("--after", type=Path, required=True, help="the new checkout's root")
+    ab_arguments(p)
     p.add_argument("--updates", type=int, default=500)
-    p.add_argument(
-        "--presets", nargs="*", choices=PRESETS, default=[p for p in PRESETS if p != "td7"]
-    )
     p.add_argument("--end-to-end", action="store_true", help="whole td3lab train runs")
     p.add_argument("--set", action="append", default=[], help="KEY=VALUE, --end-to-end")
     a = p.parse_args()

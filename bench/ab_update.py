@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from common import PRESETS, all_modes, compile_flag, mode_name  # noqa: E402
+from common import ab_arguments, all_modes, compile_flag, mode_name  # noqa: E402
 
 
 def update_rate(
@@ -39,13 +39,9 @@ def update_rate(
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--before", type=Path, required=True, help="the old checkout's root")
-    p.add_argument("--after", type=Path, required=True, help="the new checkout's root")
+    ab_arguments(p)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--seconds", type=float, default=2.0, help="measurement per process")
-    p.add_argument(
-        "--presets", nargs="*", choices=PRESETS, default=[p for p in PRESETS if p != "td7"]
-    )
     a = p.parse_args()
     cases = [(pr, m) for pr in a.presets for m in all_modes()]
     rates: dict[str, dict[str, list[float]]] = {}

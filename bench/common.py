@@ -3,6 +3,7 @@ the names of td3lab's speed modes, rates from timed windows, and its worker proc
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import subprocess
@@ -19,6 +20,15 @@ RESULTS = HERE / "results"
 PRESETS = ("ddpg", "td3", "td3-3c", "td3-new-layers", "td7")
 OBS_DIM, ACT_DIM = 24, 4  # BipedalWalker-v3
 BATCH = 256
+
+
+def ab_arguments(p: argparse.ArgumentParser) -> None:
+    """The A/B scripts' checkouts and presets (td7 only when asked: it is slow)."""
+    p.add_argument("--before", type=Path, required=True, help="the old checkout's root")
+    p.add_argument("--after", type=Path, required=True, help="the new checkout's root")
+    p.add_argument(
+        "--presets", nargs="*", choices=PRESETS, default=[p for p in PRESETS if p != "td7"]
+    )
 
 
 def mode_name(precision: str, compiled: bool) -> str:

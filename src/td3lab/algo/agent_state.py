@@ -60,20 +60,18 @@ class UpdateStats:
         got = (state["n_critic"], state["n_actor"])
         need(all(is_count(x) for x in got) and got == want,
               f"update statistics count {list(got)}, not {list(want)}")  # fmt: skip
-        sums = state["sums"]
-        if isinstance(sums, torch.Tensor) and tuple(sums.shape) == (len(self.FIELDS) - 1,):
-            sums = self._padded(sums)  # written before encoder_loss
-        check_tensor(sums, self.sums, "update statistics")
+        check_tensor(self._current(state["sums"])[0], self.sums, "update statistics")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        sums = state["sums"]
-        old = tuple(sums.shape) == (len(self.FIELDS) - 1,)
-        self.sums.copy_(self._padded(sums) if old else sums)
+        sums, old = self._current(state["sums"])
+        self.sums.copy_(sums)
         self.n_critic, self.n_actor = state["n_critic"], state["n_actor"]
         self.encoder_unknown = old and self.n_critic > 0
 
-    def _padded(self, sums: torch.Tensor) -> torch.Tensor:
-        return torch.cat([sums, sums.new_zeros(1)])
+    def _current(self, sums: Any) -> tuple[Any, bool]:
+        """Sums written before encoder_loss existed, with its sum as 0; and whether they were."""
+        old = isinstance(sums, torch.Tensor) and tuple(sums.shape) == (len(self.FIELDS) - 1,)
+        return (torch.cat([sums, sums.new_zeros(1)]) if old else sums), old
 
 
 VALUE_CLIP = ("lo", "hi", "vmax", "vmin")

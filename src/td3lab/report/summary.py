@@ -168,7 +168,7 @@ def _machine(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def _kinds(status: layout.Status) -> str | None:
-    """Every device kind that trained the run, first to last ("A + B" where it moved)."""
+    """Every device kind that trained the run, in the order first seen ("A + B" where it moved)."""
     kinds = status.get("device_kinds")
     if isinstance(kinds, list) and kinds and all(isinstance(k, str) for k in kinds):
         return " + ".join(kinds)

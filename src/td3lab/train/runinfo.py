@@ -78,7 +78,7 @@ def write_status(
             "device": str(device),
             "device_name": _device_name(device),
             "device_kind": kind,
-            "device_kinds": kinds,  # every kind that trained it, first to last
+            "device_kinds": kinds,  # every kind that trained it, in the order first seen
             "threads": torch.get_num_threads(),
             "allocator": allocator.current(),
             "precision": agent.precision,
@@ -102,14 +102,7 @@ def write_status(
 def _device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return _cpuinfo().get("model name") or platform.processor() or platform.machine()
 
 
 # The vector instructions that decide how float32 and bfloat16 products round here.
@@ -124,21 +117,26 @@ def device_kind(device: torch.device) -> str | None:
     if device.type == "cuda":
         major, minor = torch.cuda.get_device_capability(device)
         return f"compute capability {major}.{minor}"
-    found: dict[str, str] = {}
-    try:
-        with open(CPUINFO) as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                key = key.strip()
-                if key in ("vendor_id", "cpu family", "model", "flags") and key not in found:
-                    found[key] = value.strip()
-    except OSError:
-        return None
+    found = _cpuinfo()
     if not found:
         return None
     isa = [x for x in _ISA if x in found.get("flags", "").split()]
     ids = f"{found.get('vendor_id', 'cpu')} family {found.get('cpu family', '?')}"
     return f"{ids} model {found.get('model', '?')}: {' '.join(isa) or 'no AVX2'}"
+
+
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields in /proc/cpuinfo (none where it cannot be read)."""
+    found: dict[str, str] = {}
+    try:
+        with open(CPUINFO) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                found.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    found.pop("", None)  # the blank lines between processors
+    return found
 
 
 def _kinds_so_far(out: Path) -> list[str]:
