@@ -613,9 +613,14 @@ def test_summary_rows_follow_from_the_known_curves(synthetic: Path, tmp_path: Pa
         assert first == EP_LEN * (int(np.argmax(means >= 300)) + 100)
         assert r["collapses"] == "0" and r["status"] == "finished"
         assert r["threshold"] == "300.0" and r["population"] == "1"
+        # the first evaluation is 320 + c, the lowest 280 + c: walks and solves at once
+        assert r["first_walking_eval_step"] == r["first_eval_step_at_threshold"] == "1000"
+        assert r["evals_falling_after_threshold"] == "0"
     for seed in (0, 1):
         r = rows[("ddpg", seed)]
         assert r["first_step_at_threshold"] == "" and r["collapses"] == "1"
+        assert r["first_walking_eval_step"] == r["first_eval_step_at_threshold"] == ""
+        assert r["evals_falling_after_threshold"] == ""
         assert float(r["largest_drop"]) == pytest.approx(60.0)
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["runs"]) == 5
@@ -761,6 +766,54 @@ def test_a_walker_that_stands_is_called_so(tmp_path: Path) -> None:
         rows = {r["group"] + r["seed"]: r for r in csv.DictReader(f)}
     assert float(rows["td3-3c0"]["truncated_fraction_last_20pct"]) == 1.0
     assert rows["td3-3c0"]["stands"] == "True" and rows["td30"]["stands"] == "False"
+
+
+def test_walking_milestones_of_a_scripted_run() -> None:
+    """The first walking evaluation (≥ 250 with under half cut by the time limit: a slow
+    walker that runs out the clock does not count), the first at 300, and the evaluations
+    below 200 after that, on BipedalWalker-v3's threshold of 300."""
+    from td3lab.report.metrics import milestones
+
+    step = np.arange(1, 9) * 5000
+    returns = np.array([-100, 260, 255, 310, 150, 199, 200, 320.0])
+    cut = np.array([1.0, 1.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0])
+    m = milestones(step, returns, cut, 300.0)
+    assert (m.walk_step, m.reach_step, m.falls) == (15_000, 20_000, 2)
+    m = milestones(step, returns, np.full(8, np.nan), 300.0)  # logged before the share
+    assert (m.walk_step, m.reach_step, m.falls) == (10_000, 20_000, 2)
+    m = milestones(step[:3], returns[:3], cut[:3], 300.0)
+    assert (m.walk_step, m.reach_step, m.falls) == (15_000, None, None)
+    for threshold in (None, -100.0):  # Pendulum-v1 has no course to cross
+        m = milestones(step, returns, cut, threshold)
+        assert (m.walk_step, m.reach_step, m.falls) == (None, None, None)
+
+
+def test_a_milestones_median_counts_the_seeds_that_never_got_there_as_last() -> None:
+    from td3lab.report.metrics import median_first
+
+    assert median_first([30_000, None, 10_000]) == 30_000
+    assert median_first([30_000, 10_000]) == 20_000
+    assert median_first([30_000, None]) is None  # half the seeds never did
+    assert median_first([None, None, 5]) is None and median_first([]) is None
+
+
+def test_the_report_says_how_many_seeds_walk_and_when(tmp_path: Path) -> None:
+    """Walking, by evaluation: two seeds of three walk, one never at 300; the median first
+    walk is the later walker's, and a fall after 300 is counted per seed."""
+    walker = np.concatenate([np.linspace(-100, 320, 10), [150, 320, 330]])
+    slow = np.concatenate([np.linspace(-100, 240, 10), [260, 270, 280]])
+    stander = np.full(13, -40.0)
+    for seed, evals in enumerate((walker, slow, stander)):
+        write_run(tmp_path / f"td3__seed{seed}", "td3", seed, np.linspace(-100, 200, 130),
+                  evals, truncated=1.0 if seed == 2 else 0.0)  # fmt: skip
+    out = tmp_path / "report"
+    md = build_report([tmp_path], out=out, reps=50).markdown.read_text()
+    section = md[md.index("## Walking, by evaluation") : md.index("## Overestimation")]
+    row = next(line for line in section.splitlines() if line.startswith("| td3 "))
+    assert [c.strip() for c in row.strip("|").split("|")] == [
+        "td3", "3", "2/3", "11,000", "1/3", "not by the median seed", "1, —, —"
+    ]  # fmt: skip
+    assert "at least 250" in section and "below 200" in section
 
 
 def test_runs_written_before_the_time_limit_column_still_report(tmp_path: Path) -> None:

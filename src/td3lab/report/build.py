@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from td3lab.errors import UsageError
-from td3lab.report import sections
+from td3lab.report import sections, table2
 from td3lab.report.analysis import Analysis, analyse
 from td3lab.report.document import Document
 from td3lab.report.figure_sections import Images, figures_section
@@ -54,7 +54,7 @@ def build_report(
     sections.intro(doc, a, window, reps, unfinished)
     sections.at_a_glance(doc, images, a, aggs)
     sections.runs_table(doc, a.metrics, root)
-    sections.table2(doc, a.metrics, a.thresholds)
+    table2.table2(doc, a.metrics, a.thresholds)
     sections.aggregate(doc, aggs, a.envs, reps)
     figures_section(doc, images, a, window)
     sections.definitions(doc, window)

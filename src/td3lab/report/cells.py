@@ -3,9 +3,19 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
+from td3lab.report.document import Document
 from td3lab.report.metrics import MIN_SEEDS_FOR_CI, GroupMetrics, Summary, paper_table2
+
+T = TypeVar("T")
+# A table as its columns: each one's header beside how a row's cell is written.
+Columns = Sequence[tuple[str, Callable[[T], str]]]
+
+
+def table(doc: Document, columns: Columns[T], items: Sequence[T]) -> None:
+    doc.table([h for h, _ in columns], [[cell(x) for _, cell in columns] for x in items])
 
 
 def num(x: float | None, digits: int = 1) -> str:

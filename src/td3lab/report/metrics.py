@@ -5,6 +5,7 @@ docs/report.md defines each measure; the definitions are repeated where they are
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,14 @@ STABILITY_LOWEST = "Low"
 # would otherwise call stable. A group stands when most of its seeds do.
 STANDS_TRUNCATED = 0.5
 STANDS_RETURN = 0.5
+
+# Milestones read off the evaluations (the issues' own criteria, as fractions of the solved
+# threshold: 250 and 200 on BipedalWalker-v3's 300). A run first *walks* at an evaluation
+# whose mean return reaches WALKS_RETURN of the threshold with under STANDS_TRUNCATED of its
+# episodes cut by the time limit: it crosses the course, most of the way to solved. After
+# its first evaluation at the threshold, an evaluation below FALLS_RETURN of it is a *fall*.
+WALKS_RETURN = 5 / 6
+FALLS_RETURN = 2 / 3
 
 # The paper's own Table 2 (BipedalWalker-v3): average reward, stability, training time.
 PAPER_ENV = "BipedalWalker-v3"
@@ -90,6 +99,7 @@ class RunMetrics:
     critic_disagreement: float
     truncated_late: float  # mean share of time-limit endings in the last 20%'s evaluations
     stands: bool
+    milestones: Milestones
 
 
 def _status_float(run: Run, key: str) -> float:
@@ -158,7 +168,35 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
         critic_disagreement=_finite_mean(tr["critic_disagreement"]) if run.n_critics > 1 else NAN,
         truncated_late=truncated_late,
         stands=stands(truncated_late, float(np.mean(late)) if late.size else NAN, threshold),
+        milestones=milestones(ev["step"], evals, ev["truncated_fraction"], threshold),
     )
+
+
+@dataclass
+class Milestones:
+    """When a run's evaluations first walked and first reached the threshold (steps; None:
+    not yet), and how many evaluations fell after that (None: nothing to fall from)."""
+
+    walk_step: int | None = None
+    reach_step: int | None = None
+    falls: int | None = None
+
+
+def milestones(
+    step: np.ndarray, returns: np.ndarray, truncated: np.ndarray, threshold: float | None
+) -> Milestones:
+    """WALKS_RETURN and FALLS_RETURN (above) on one run's evaluations. An evaluation logged
+    before td3lab recorded the time-limit share is judged by its return alone."""
+    if threshold is None or threshold <= 0:
+        return Milestones()  # no course to cross (Pendulum-v1's episodes all end by the clock)
+    returns = np.asarray(returns, dtype=float)
+    cut = np.asarray(truncated, dtype=float)
+    walking = (returns >= WALKS_RETURN * threshold) & ~(cut >= STANDS_TRUNCATED)
+    walk, reach = np.flatnonzero(walking), stats.first_reach(returns, threshold)
+    if reach is None:
+        return Milestones(int(step[walk[0]]) if walk.size else None)
+    falls = int(np.sum(returns[reach + 1 :] < FALLS_RETURN * threshold))
+    return Milestones(int(step[walk[0]]) if walk.size else None, int(step[reach]), falls)
 
 
 def stands(truncated_late: float, return_late: float, threshold: float | None) -> bool:
@@ -226,6 +264,25 @@ class GroupMetrics:
     @property
     def n_finished(self) -> int:
         return sum(m.run.finished for m in self.runs)
+
+    @property
+    def walk_steps(self) -> list[int | None]:
+        return [m.milestones.walk_step for m in self.runs]
+
+    @property
+    def eval_reach_steps(self) -> list[int | None]:
+        return [m.milestones.reach_step for m in self.runs]
+
+
+def median_first(steps: list[int | None]) -> float | None:
+    """The median over seeds of the step a milestone came at, a seed that never reached it
+    counted as later than any; None when the median seed has not reached it."""
+    x = np.sort([math.inf if s is None else float(s) for s in steps])
+    if not x.size:
+        return None
+    mid = x.size // 2
+    median = x[mid] if x.size % 2 else (x[mid - 1] + x[mid]) / 2
+    return float(median) if math.isfinite(median) else None
 
 
 def stability_word(std_late: float, drop: float, scale: float) -> str:

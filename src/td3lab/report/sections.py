@@ -1,16 +1,14 @@
 """The report's text sections, in the order it reads: the introduction, At a glance, Runs,
-Table 2 in numbers, the aggregate statistics and the definitions. Each presents what
-`analysis` and `metrics` computed; the figures are `figure_sections`'."""
+(Table 2 in numbers, which is `table2`'s), the aggregate statistics and the definitions.
+Each presents what `analysis` and `metrics` computed; the figures are `figure_sections`'."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TypeVar
 
 from td3lab.report import analysis
 from td3lab.report.analysis import Analysis, Glance
-from td3lab.report.cells import ci, num, paper, seeds, sig, steps, summary, truncated
+from td3lab.report.cells import ci, num, paper, seeds, steps, summary, table, truncated
 from td3lab.report.document import Document
 from td3lab.report.figure_sections import Images, steps_comparison
 from td3lab.report.metrics import (
@@ -26,14 +24,6 @@ from td3lab.report.metrics import (
 )
 from td3lab.report.summary import folder_label
 from td3lab.text import duration
-
-T = TypeVar("T")
-# A table as its columns: each one's header beside how a row's cell is written.
-Columns = Sequence[tuple[str, Callable[[T], str]]]
-
-
-def _table(doc: Document, columns: Columns[T], items: Sequence[T]) -> None:
-    doc.table([h for h, _ in columns], [[cell(x) for _, cell in columns] for x in items])
 
 
 def unfinished(a: Analysis, root: Path | None) -> list[str]:
@@ -174,7 +164,7 @@ def _standing_text(g: Glance) -> str:
 
 def runs_table(doc: Document, metrics: list[GroupMetrics], root: Path | None) -> None:
     doc.heading(1, "Runs")
-    _table(
+    table(
         doc,
         [
             ("group", lambda p: p[0].group.label),
@@ -192,124 +182,6 @@ def runs_table(doc: Document, metrics: list[GroupMetrics], root: Path | None) ->
     )
 
 
-# ---------------------------------------------------------------------------- Table 2
-
-
-def table2(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> None:
-    doc.heading(1, "Table 2 in numbers")
-    doc.para(
-        "Every number is the mean ± sample std over the group's seeds; `(n=k)` marks a number "
-        "that rests on fewer seeds than the group has. The paper's own values (BipedalWalker-v3, "
-        "one run each) stand beside ours; `td3` is not in the paper."
-    )
-    doc.heading(2, "Average reward and stability")
-    _table(doc, _REWARD_AND_STABILITY, metrics)
-    doc.heading(2, "Training time")
-    _training_time(doc, metrics)
-    doc.heading(2, "Sample efficiency, learning rate, inflection points")
-    _sample_efficiency(doc, metrics, thresholds)
-    doc.para(
-        "Steps and time to threshold average the seeds that reached it (the count is beside). "
-        "Inflection points are found on the seeds' mean smoothed curve, the bold line of the "
-        "training figures, whose trailing average lags the raw returns by (window − 1)/2 "
-        "episodes."
-    )
-    doc.heading(2, "Overestimation")
-    _table(doc, _OVERESTIMATION, metrics)
-
-
-_REWARD_AND_STABILITY: Columns[GroupMetrics] = [
-    ("group", lambda gm: gm.group.label),
-    ("seeds", seeds),
-    (f"eval return, last {EVAL_LAST}", lambda gm: summary(gm.eval_last, gm.n_seeds)),
-    (f"train return, last {TRAIN_LAST}", lambda gm: summary(gm.train_last, gm.n_seeds)),
-    (f"eval std, last {LAST_FRACTION:.0%}", lambda gm: summary(gm.eval_std_late, gm.n_seeds)),
-    ("largest drop (smoothed)", lambda gm: summary(gm.max_drop, gm.n_seeds)),
-    ("stability", lambda gm: gm.stability + (" (stands)" if gm.stands else "")),
-    ("paper: reward", lambda gm: paper(gm, 0)),
-    ("paper: stability", lambda gm: paper(gm, 1)),
-]
-
-_OVERESTIMATION: Columns[GroupMetrics] = [
-    ("group", lambda gm: gm.group.label),
-    ("critics", lambda gm: str(gm.group.n_critics)),
-    ("mean Q₁(s₀) − discounted return", lambda gm: summary(gm.overestimation, gm.n_seeds)),
-    (
-        "mean min_i Q_i(s₀) − discounted return",
-        lambda gm: summary(gm.overestimation_min, gm.n_seeds),
-    ),
-    (
-        "mean critic disagreement",
-        lambda gm: (
-            summary(gm.critic_disagreement, gm.n_seeds, sig) if gm.group.n_critics > 1 else "—"
-        ),
-    ),
-]
-
-
-def _training_time(doc: Document, metrics: list[GroupMetrics]) -> None:
-    fastest = analysis.fastest_steps_per_s(metrics)
-
-    def relative(gm: GroupMetrics) -> str:
-        return num(fastest / gm.steps_per_s.mean, 2) if gm.steps_per_s.mean > 0 else "—"
-
-    _table(
-        doc,
-        [
-            ("group", lambda gm: gm.group.label),
-            ("seeds", seeds),
-            ("wall clock", lambda gm: summary(gm.wall_time, gm.n_seeds, duration)),
-            ("env steps/s", lambda gm: summary(gm.steps_per_s, gm.n_seeds)),
-            ("updates/s", lambda gm: summary(gm.updates_per_s, gm.n_seeds)),
-            ("device", lambda gm: gm.devices),
-            ("time per step, × fastest", relative),
-            ("paper: time", lambda gm: paper(gm, 2)),
-        ],
-        metrics,
-    )
-
-
-def _sample_efficiency(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> None:
-    def reached(gm: GroupMetrics) -> str:
-        has = thresholds[gm.group.env_id] is not None
-        return f"{gm.reach_step.n}/{gm.n_seeds}" if has else "no threshold"
-
-    _table(
-        doc,
-        [
-            ("group", lambda gm: gm.group.label),
-            ("seeds reaching threshold", reached),
-            (
-                "steps to threshold",
-                lambda gm: summary(gm.reach_step, gm.reach_step.n, lambda x: f"{x:,.0f}"),
-            ),
-            ("time to threshold", lambda gm: summary(gm.reach_time, gm.reach_time.n, duration)),
-            (
-                "learning rate (return/episode)",
-                lambda gm: summary(gm.learning_rate, gm.n_seeds, sig),
-            ),
-            ("improvement phase (episodes)", _rise),
-            ("inflection points: episode (slope before → after)", _bends),
-        ],
-        metrics,
-    )
-
-
-def _rise(gm: GroupMetrics) -> str:
-    if not gm.rise_start.n:
-        return "—"
-    return f"{num(gm.rise_start.mean, 0)} → {num(gm.rise_end.mean, 0)}"
-
-
-def _bends(gm: GroupMetrics) -> str:
-    return (
-        ", ".join(
-            f"{p.index} ({sig(p.slope_before)} → {sig(p.slope_after)}/ep)" for p in gm.inflections
-        )
-        or "—"
-    )
-
-
 # ---------------------------------------------------------------------------- aggregates
 
 
@@ -322,7 +194,7 @@ def aggregate(doc: Document, aggs: list[Aggregate], envs: list[str], reps: int) 
         "the group's seeds with replacement). With fewer than 4 seeds the IQM cuts nothing and "
         "equals the mean. Few seeds give wide intervals: read them, not only the point."
     )
-    _table(
+    table(
         doc,
         [
             ("group", lambda ag: ag.group.label),

@@ -31,6 +31,7 @@ COLUMNS = (
     "final_eval_return", "final_eval_step", "best_eval_return", "best_eval_step",
     "final_eval_truncated_fraction", "truncated_fraction_last_20pct", "stands",
     "train_return_last_100", "train_episodes", "threshold", "first_step_at_threshold",
+    "first_walking_eval_step", "first_eval_step_at_threshold", "evals_falling_after_threshold",
     "collapses", "largest_drop", "wall_time_s", "steps_per_s", "updates_per_s", "device",
     "device_name", "device_kind", "cpu_cores", "precision", "compiled", "population",
     "torch_version", "td3lab_version", "td3lab_commit",
@@ -65,6 +66,9 @@ def run_row(gm: GroupMetrics, m: RunMetrics, root: Path | None, threshold: float
         "train_episodes": int(run.episodes["return"].size),
         "threshold": threshold,
         "first_step_at_threshold": int(m.reach_step) if m.reach_step is not None else None,
+        "first_walking_eval_step": m.milestones.walk_step,
+        "first_eval_step_at_threshold": m.milestones.reach_step,
+        "evals_falling_after_threshold": m.milestones.falls,
         "collapses": collapses(m.smoothed, COLLAPSE_FRACTION * scale)
         if math.isfinite(scale)
         else None,
