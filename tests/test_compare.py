@@ -251,7 +251,7 @@ def test_a_dry_run_lists_the_runs_in_the_order_they_start(
 
     status_file = out / "td3__seed1" / "run.json"
     status = json.loads(status_file.read_text())
-    status.update(status="interrupted", steps_done=1300)
+    status.update(status="interrupted", steps_done=1300, steps_per_s=0.5)
     status_file.write_text(json.dumps(status))
     ckpts = layout.checkpoint_dir(out / "td3__seed1")
     ckpts.mkdir(parents=True, exist_ok=True)
@@ -265,8 +265,9 @@ def test_a_dry_run_lists_the_runs_in_the_order_they_start(
     assert lines[0].endswith(f"finished -> {out / 'ddpg__seed0'}")
     assert (
         lines[3]
-        == f"  1. td3 seed 1: unfinished, resumes at 1,200/3,000 steps -> {out / 'td3__seed1'}"
-    )
+        == "  1. td3 seed 1: unfinished, resumes at 1,200/3,000 steps, 60 min 00 s left at its "
+        f"0.5 steps/s so far -> {out / 'td3__seed1'}"
+    )  # 1,800 steps at its own rate
 
 
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:
