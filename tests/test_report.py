@@ -427,6 +427,71 @@ def test_a_report_needs_only_the_runs_metric_files(reference: Path, tmp_path: Pa
         assert a == b, name
 
 
+def test_kept_runs_give_the_same_report_and_are_refreshed(reference: Path, tmp_path: Path) -> None:
+    """--keep-runs copies each run's metric files, and its sweep's compare commands, under
+    the run's name in the report (a row still being written left out), and the report read
+    from DIR alone is the same; a later keep refreshes the copies it makes and leaves the
+    other runs kept there as they were."""
+    import shutil
+
+    study = tmp_path / "study"
+    a, b = study / "sweep-a" / "run", study / "sweep-b" / "run"
+    for run in (a, b):
+        shutil.copytree(reference, run)
+    layout.sweep_logs(a.parent).mkdir(parents=True, exist_ok=True)
+    (layout.sweep_logs(a.parent) / layout.COMMANDS).write_text("2026-12-21 td3lab compare\n")
+    with open(b / "episodes.csv", "a") as f:
+        f.write("12345,9")  # a row the run is writing
+    kept, out = tmp_path / "kept", tmp_path / "report"
+    argv = ["report", str(study / "sweep-a"), str(study / "sweep-b"), "--bootstrap", "50"]
+    assert main([*argv, "--out", str(out), "--keep-runs", str(kept)]) == 0
+    files = sorted(str(p.relative_to(kept)) for p in kept.rglob("*") if p.is_file())
+    assert files == sorted(
+        [f"sweep-a/logs/{layout.COMMANDS}"]
+        + [f"sweep-{s}/run/{name}" for s in "ab" for name in layout.METRIC_FILES]
+    )
+    assert (kept / "sweep-b/run/episodes.csv").read_bytes() == (a / "episodes.csv").read_bytes()
+    assert main(["report", str(kept), "--out", str(tmp_path / "again"), "--bootstrap", "50"]) == 0
+    for name in ("report.md", "summary.csv"):
+        assert (out / name).read_text() == (tmp_path / "again" / name).read_text(), name
+    commands = json.loads((out / "summary.json").read_text())["commands"]
+    assert commands == ["2026-12-21 td3lab compare"]
+
+    shutil.rmtree(study / "sweep-b")  # its machine is gone; its kept copy stays
+    (a / "evals.csv").write_text(
+        (a / "evals.csv").read_text() + (a / "evals.csv").read_text().splitlines()[-1] + "\n"
+    )
+    assert main(["report", str(study), "--out", str(out), "--keep-runs", str(kept)]) == 0
+    assert (kept / "sweep-a/run/evals.csv").read_bytes() == (a / "evals.csv").read_bytes()
+    assert (kept / "sweep-b/run/run.json").is_file()
+
+
+def test_kept_runs_never_overwrite_a_run_folder_or_the_report(
+    reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """Each refusal is one line, exit 2, before anything is written."""
+    import shutil
+
+    study = tmp_path / "study"
+    run = study / "run"
+    shutil.copytree(reference, run)
+    other = tmp_path / "other" / "run"  # a real run folder where a copy would go
+    shutil.copytree(reference, other)
+    report = tmp_path / "report"
+    for dest, message in [
+        (run / "kept", "lies in the run folder"),
+        (tmp_path / "other", "holds best.safetensors"),
+        (report / "runs", "lies in the report's folder"),
+        (run / "config.json", "would write config.json"),
+    ]:
+        before = sorted(tmp_path.rglob("*"))
+        argv = ["report", str(study), "--out", str(report), "--keep-runs", str(dest)]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert sorted(tmp_path.rglob("*")) == before
+
+
 def test_single_run_folder(synthetic: Path, tmp_path: Path) -> None:
     run = synthetic / "td3-3c__seed1"
     assert main(["report", str(run), "--out", str(tmp_path / "r")]) == 0

@@ -57,6 +57,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="bootstrap replicates of every confidence interval (default 2000)",
     )
+    p.add_argument(
+        "--keep-runs",
+        type=Path,
+        metavar="DIR",
+        help="first copy each run's metric files (config, run.json, CSVs; no checkpoints) "
+        "into DIR under its name in the report, and write the report from the copies",
+    )
     p.set_defaults(func=_main)
 
 
@@ -69,7 +76,12 @@ def _main(args: argparse.Namespace) -> int:
     threshold = {None: "auto", "none": None}.get(args.threshold, args.threshold)
     out = args.out or Path(args.paths[0]) / "report"
     result = build_report(
-        args.paths, out, window=args.window, threshold=threshold, reps=args.bootstrap
+        args.paths,
+        out,
+        window=args.window,
+        threshold=threshold,
+        reps=args.bootstrap,
+        keep_runs=args.keep_runs,
     )
     for warning in result.warnings:
         print(f"td3lab report: warning: {warning}", file=sys.stderr)

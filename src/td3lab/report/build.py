@@ -7,11 +7,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from td3lab.errors import UsageError
-from td3lab.report import sections, table2
+from td3lab.report import keep, sections, table2
 from td3lab.report.analysis import Analysis, analyse
 from td3lab.report.document import Document
 from td3lab.report.figure_sections import Images, figures_section
 from td3lab.report.metrics import aggregates
+from td3lab.report.runs import find_runs, load_run
 from td3lab.report.summary import SUMMARY_FILES, label_root, write_summary
 from td3lab.runfolder.files import atomic_folder, atomic_write_bytes, atomic_write_text
 from td3lab.runfolder.paths import check_output_folder
@@ -39,11 +40,16 @@ def build_report(
     window: int = 100,
     threshold: float | str | None = "auto",
     reps: int = 2000,
+    keep_runs: Path | None = None,
 ) -> ReportResult:
     """Write report.md, report.html and the figures into `out` (see `analyse`), whole or
-    not at all: into a temporary folder beside it, which then takes its place."""
+    not at all: into a temporary folder beside it, which then takes its place. With
+    `keep_runs`, the runs' metric files are first copied there (`keep`), and the report is
+    written from the copies."""
     out = Path(out)
     _check_out(out)
+    if keep_runs is not None:
+        paths = _kept(paths, Path(keep_runs), out)
     a = analyse(paths, window, threshold)
     root = label_root(paths)
     unfinished = sections.unfinished(a, root)
@@ -78,6 +84,23 @@ def build_report(
         a.warnings,
         summary,
     )
+
+
+def _kept(paths: list[Path], dest: Path, out: Path) -> list[Path]:
+    """The runs under `paths`, each read whole first (a damaged one stops everything), then
+    copied into `dest`; the copies, for the report to read."""
+    report = out.resolve()
+    if report == dest.resolve() or report in dest.resolve().parents:
+        raise UsageError(
+            f"--keep-runs {dest} lies in the report's folder {out}, which a report replaces "
+            "whole; keep the runs beside it"
+        )
+    found = find_runs([Path(p) for p in paths])
+    for run in found:
+        load_run(run)
+    kept = keep.kept_folders(found, label_root(paths), dest)
+    keep.keep(kept)
+    return [kept.get(run.resolve(), run) for run in found]
 
 
 def _is_report_file(path: Path) -> bool:
