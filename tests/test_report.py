@@ -427,60 +427,125 @@ def test_a_report_needs_only_the_runs_metric_files(reference: Path, tmp_path: Pa
         assert a == b, name
 
 
-def test_kept_runs_give_the_same_report_and_are_refreshed(reference: Path, tmp_path: Path) -> None:
-    """--keep-runs copies each run's metric files, and its sweep's compare commands, under
-    the run's name in the report (a row still being written left out), and the report read
-    from DIR alone is the same; a later keep refreshes the copies it makes and leaves the
-    other runs kept there as they were."""
+def _copy_run(reference: Path, folder: Path, commands: str | None = None) -> Path:
     import shutil
 
+    shutil.copytree(reference, folder)
+    if commands is not None:
+        layout.sweep_logs(folder.parent).mkdir(parents=True, exist_ok=True)
+        (layout.sweep_logs(folder.parent) / layout.COMMANDS).write_text(commands)
+    return folder
+
+
+def _folders(out: Path) -> list[str]:
+    with open(out / "summary.csv", newline="") as f:
+        return [r["folder"] for r in csv.DictReader(f)]
+
+
+def test_kept_runs_give_the_same_report_and_are_refreshed(
+    reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--keep-runs copies each run's metric files, and its sweep's compare commands, under
+    the run's name in the report (a row still being written left out); the report is read
+    from the copies and is the one `report DIR` writes; a later keep refreshes the copies it
+    makes, adds the commands started since, and leaves the other runs kept there alone."""
+    from td3lab.report import keep
+
     study = tmp_path / "study"
-    a, b = study / "sweep-a" / "run", study / "sweep-b" / "run"
-    for run in (a, b):
-        shutil.copytree(reference, run)
-    layout.sweep_logs(a.parent).mkdir(parents=True, exist_ok=True)
-    (layout.sweep_logs(a.parent) / layout.COMMANDS).write_text("2026-12-21 td3lab compare\n")
+    a = _copy_run(reference, study / "sweep-a" / "run", "2026-12-20 td3lab compare A\n")
+    b = _copy_run(reference, study / "sweep-b" / "run")
     with open(b / "episodes.csv", "a") as f:
         f.write("12345,9")  # a row the run is writing
     kept, out = tmp_path / "kept", tmp_path / "report"
+    copy = keep.keep
+
+    def copy_then_lose_the_originals(folders: dict[Path, Path]) -> None:
+        copy(folders)
+        for source in folders:
+            (source / "evals.csv").rename(source / "evals.csv.away")
+
+    monkeypatch.setattr(keep, "keep", copy_then_lose_the_originals)
     argv = ["report", str(study / "sweep-a"), str(study / "sweep-b"), "--bootstrap", "50"]
     assert main([*argv, "--out", str(out), "--keep-runs", str(kept)]) == 0
+    monkeypatch.undo()
+    for run in (a, b):
+        (run / "evals.csv.away").rename(run / "evals.csv")
     files = sorted(str(p.relative_to(kept)) for p in kept.rglob("*") if p.is_file())
     assert files == sorted(
         [f"sweep-a/logs/{layout.COMMANDS}"]
         + [f"sweep-{s}/run/{name}" for s in "ab" for name in layout.METRIC_FILES]
     )
     assert (kept / "sweep-b/run/episodes.csv").read_bytes() == (a / "episodes.csv").read_bytes()
-    assert main(["report", str(kept), "--out", str(tmp_path / "again"), "--bootstrap", "50"]) == 0
+    again = tmp_path / "again"
+    assert main(["report", str(kept), "--out", str(again), "--bootstrap", "50"]) == 0
     for name in ("report.md", "summary.csv"):
-        assert (out / name).read_text() == (tmp_path / "again" / name).read_text(), name
+        assert (out / name).read_text() == (again / name).read_text(), name
     commands = json.loads((out / "summary.json").read_text())["commands"]
-    assert commands == ["2026-12-21 td3lab compare"]
+    assert commands == ["2026-12-20 td3lab compare A"]
 
-    shutil.rmtree(study / "sweep-b")  # its machine is gone; its kept copy stays
-    (a / "evals.csv").write_text(
-        (a / "evals.csv").read_text() + (a / "evals.csv").read_text().splitlines()[-1] + "\n"
-    )
+    # sweep-b's machine is gone, its copy stays; sweep-a trained on, was started once more
+    import shutil
+
+    shutil.rmtree(study / "sweep-b")
+    evals = (a / "evals.csv").read_text()
+    (a / "evals.csv").write_text(evals + evals.splitlines()[-1] + "\n")
+    with open(layout.sweep_logs(a.parent) / layout.COMMANDS, "a") as f:
+        f.write("2026-12-21 td3lab compare A\n")
+    leftover = kept / "sweep-a" / ".run.x1y2.new"  # what a killed keep leaves
+    shutil.copytree(kept / "sweep-a" / "run", leftover)
     assert main(["report", str(study), "--out", str(out), "--keep-runs", str(kept)]) == 0
     assert (kept / "sweep-a/run/evals.csv").read_bytes() == (a / "evals.csv").read_bytes()
-    assert (kept / "sweep-b/run/run.json").is_file()
+    assert (kept / "sweep-b/run/run.json").is_file() and not leftover.exists()
+    assert (kept / "sweep-a/logs" / layout.COMMANDS).read_text().splitlines() == [
+        "2026-12-20 td3lab compare A", "2026-12-21 td3lab compare A"
+    ]  # fmt: skip
+    assert _folders(out) == ["sweep-a/run"]  # named as in `report kept`, from kept/
+
+
+def test_a_kept_copy_further_along_than_its_run_is_kept(
+    reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A run started again from zero where a lost machine had trained it (its copy got
+    further) leaves the copy as it is, says so, and the report reads the copy."""
+    run = _copy_run(reference, tmp_path / "study" / "sweep" / "run")
+    kept = tmp_path / "kept"
+    argv = ["report", str(tmp_path / "study"), "--out", str(tmp_path / "r"), "--keep-runs"]
+    assert main([*argv, str(kept)]) == 0
+    before = {p: p.read_bytes() for p in kept.rglob("*") if p.is_file()}
+    status = json.loads((run / "run.json").read_text())
+    steps = status["steps_done"]
+    status.update(steps_done=steps // 2, status="interrupted")
+    (run / "run.json").write_text(json.dumps(status))
+    capsys.readouterr()
+    assert main([*argv, str(kept)]) == 0
+    assert "is kept as it is: its" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in kept.rglob("*") if p.is_file()} == before
+    with open(tmp_path / "r" / "summary.csv", newline="") as f:
+        (row,) = csv.DictReader(f)
+    assert int(row["steps_done"]) == steps
 
 
 def test_kept_runs_never_overwrite_a_run_folder_or_the_report(
     reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
-    """Each refusal is one line, exit 2, before anything is written."""
-    import shutil
-
+    """Each refusal is one line, exit 2, before anything is written: a copy into a run
+    folder, onto one, onto a copy of another run, into the PATHs read or the report."""
     study = tmp_path / "study"
-    run = study / "run"
-    shutil.copytree(reference, run)
-    other = tmp_path / "other" / "run"  # a real run folder where a copy would go
-    shutil.copytree(reference, other)
+    run = _copy_run(reference, study / "sweep" / "run")
+    _copy_run(reference, tmp_path / "other" / "sweep" / "run")  # a real run folder there
+    foreign = tmp_path / "foreign" / "sweep" / "run"
+    foreign.mkdir(parents=True)
+    for name in layout.METRIC_FILES:
+        (foreign / name).write_bytes((run / name).read_bytes())
+    config = json.loads((foreign / "config.json").read_text())
+    (foreign / "config.json").write_text(json.dumps({**config, "seed": config["seed"] + 1}))
     report = tmp_path / "report"
     for dest, message in [
         (run / "kept", "lies in the run folder"),
         (tmp_path / "other", "holds best.safetensors"),
+        (tmp_path / "foreign", "is a copy of another run"),
+        (study / "sweep", "holds the run folder"),
+        (study / "kept", "would lie in"),
         (report / "runs", "lies in the report's folder"),
         (run / "config.json", "would write config.json"),
     ]:
@@ -844,6 +909,9 @@ def test_walking_milestones_of_a_scripted_run() -> None:
     cut = np.array([1.0, 1.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0])
     m = milestones(step, returns, cut, 300.0)
     assert (m.walk_step, m.reach_step, m.falls) == (15_000, 20_000, 2)
+    # the bounds: 250 walks when under half are cut, 300 reaches, 200 is no fall
+    m = milestones(step[:4], np.array([250.0, 250, 300, 200]), np.array([0.5, 0.49, 0, 0]), 300)
+    assert (m.walk_step, m.reach_step, m.falls) == (10_000, 15_000, 0)
     m = milestones(step, returns, np.full(8, np.nan), 300.0)  # logged before the share
     assert (m.walk_step, m.reach_step, m.falls) == (10_000, 20_000, 2)
     m = milestones(step[:3], returns[:3], cut[:3], 300.0)
@@ -863,12 +931,13 @@ def test_a_milestones_median_counts_the_seeds_that_never_got_there_as_last() -> 
 
 
 def test_the_report_says_how_many_seeds_walk_and_when(tmp_path: Path) -> None:
-    """Walking, by evaluation: two seeds of three walk, one never at 300; the median first
-    walk is the later walker's, and a fall after 300 is counted per seed."""
+    """Walking, by evaluation: two seeds of three walk (the third scores 260 running out the
+    clock), one never at 300; the median first walk is the later walker's, and a fall
+    after 300 is counted per seed."""
     walker = np.concatenate([np.linspace(-100, 320, 10), [150, 320, 330]])
     slow = np.concatenate([np.linspace(-100, 240, 10), [260, 270, 280]])
-    stander = np.full(13, -40.0)
-    for seed, evals in enumerate((walker, slow, stander)):
+    out_of_time = np.full(13, 260.0)  # every episode cut by the time limit: not walking
+    for seed, evals in enumerate((walker, slow, out_of_time)):
         write_run(tmp_path / f"td3__seed{seed}", "td3", seed, np.linspace(-100, 200, 130),
                   evals, truncated=1.0 if seed == 2 else 0.0)  # fmt: skip
     out = tmp_path / "report"
@@ -879,6 +948,13 @@ def test_the_report_says_how_many_seeds_walk_and_when(tmp_path: Path) -> None:
         "td3", "3", "2/3", "11,000", "1/3", "not by the median seed", "1, —, —"
     ]  # fmt: skip
     assert "at least 250" in section and "below 200" in section
+    status = json.loads((tmp_path / "td3__seed2" / "run.json").read_text())
+    (tmp_path / "td3__seed2" / "run.json").write_text(json.dumps({**status, "status": "running"}))
+    md = build_report([tmp_path], out=out, reps=50).markdown.read_text()
+    row = next(
+        line for line in md[md.index("## Walking") :].splitlines() if line.startswith("| td3 ")
+    )
+    assert "| 3 (2 finished) |" in row and "not by the median seed yet" in row
 
 
 def test_runs_written_before_the_time_limit_column_still_report(tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ from td3lab.report.document import Document
 from td3lab.report.figure_sections import Images, figures_section
 from td3lab.report.metrics import aggregates
 from td3lab.report.runs import find_runs, load_run
-from td3lab.report.summary import SUMMARY_FILES, label_root, write_summary
+from td3lab.report.summary import SUMMARY_FILES, folder_label, label_root, write_summary
 from td3lab.runfolder.files import atomic_folder, atomic_write_bytes, atomic_write_text
 from td3lab.runfolder.paths import check_output_folder
 
@@ -48,10 +48,13 @@ def build_report(
     written from the copies."""
     out = Path(out)
     _check_out(out)
-    if keep_runs is not None:
-        paths = _kept(paths, Path(keep_runs), out)
-    a = analyse(paths, window, threshold)
+    notes: list[str] = []
     root = label_root(paths)
+    if keep_runs is not None:
+        paths, notes = _kept(paths, Path(keep_runs), out)
+        root = Path(keep_runs).resolve()  # the copies are named as `report DIR` names them
+    a = analyse(paths, window, threshold)
+    a.warnings[:0] = notes
     unfinished = sections.unfinished(a, root)
     aggs = aggregates(a.metrics, reps)
 
@@ -86,9 +89,10 @@ def build_report(
     )
 
 
-def _kept(paths: list[Path], dest: Path, out: Path) -> list[Path]:
+def _kept(paths: list[Path], dest: Path, out: Path) -> tuple[list[Path], list[str]]:
     """The runs under `paths`, each read whole first (a damaged one stops everything), then
-    copied into `dest`; the copies, for the report to read."""
+    copied into `dest`: the copies, for the report to read, and a line per copy kept as it
+    was."""
     report = out.resolve()
     if report == dest.resolve() or report in dest.resolve().parents:
         raise UsageError(
@@ -98,9 +102,11 @@ def _kept(paths: list[Path], dest: Path, out: Path) -> list[Path]:
     found = find_runs([Path(p) for p in paths])
     for run in found:
         load_run(run)
-    kept = keep.kept_folders(found, label_root(paths), dest)
+    kept, notes = keep.kept_folders(found, list(paths), label_root(paths), dest)
     keep.keep(kept)
-    return [kept.get(run.resolve(), run) for run in found]
+    # Each run was copied or its copy kept; a run read from inside `dest` is its own copy.
+    root, inside = label_root(paths), dest.resolve()
+    return [r if inside in r.parents else dest / folder_label(r, root) for r in found], notes
 
 
 def _is_report_file(path: Path) -> bool:

@@ -1,11 +1,13 @@
 """`td3lab report --keep-runs DIR`: a result's evidence, kept beside its report. Each run's
 metric files (config.json, run.json and the CSVs; never its checkpoints, TensorBoard files or
 logs) go into DIR under the name the report gives the run, with the `compare` commands of its
-sweep, so that `td3lab report DIR` on a fresh clone writes the same report and a lost
-machine costs only the checkpoints."""
+sweep, so that `td3lab report DIR` on a fresh clone reads the same numbers and a lost machine
+costs the runs' checkpoints, not their evidence."""
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 from td3lab.errors import UsageError
@@ -17,9 +19,13 @@ from td3lab.runfolder.paths import check_output_folder
 FLAG = "--keep-runs"
 
 
-def kept_folders(runs: list[Path], root: Path | None, dest: Path) -> dict[Path, Path]:
-    """{run folder: its copy under `dest`}, every copy checked before anything is written: a
-    copy replaces an earlier copy of the same name, never a run folder nor other files."""
+def kept_folders(
+    runs: list[Path], paths: list[Path], root: Path | None, dest: Path
+) -> tuple[dict[Path, Path], list[str]]:
+    """{run folder: its copy under `dest`} for the runs to copy, every copy checked before
+    anything is written, and a line for each run whose copy is kept as it is. A copy
+    replaces an earlier copy of the same run that got no further, never another run, a
+    run folder or other files."""
     check_output_folder(dest, FLAG)
     if root is None:
         raise UsageError(
@@ -28,46 +34,115 @@ def kept_folders(runs: list[Path], root: Path | None, dest: Path) -> dict[Path, 
         )
     dest_abs = dest.resolve()
     out: dict[Path, Path] = {}
+    notes: list[str] = []
     for run in runs:
         source = Path(run).resolve()
-        if dest_abs == source or dest_abs in source.parents:
-            continue  # a copy kept there already: read as it is
         if source in dest_abs.parents:
             raise UsageError(
                 f"{FLAG} {dest} lies in the run folder {source}, which only training writes"
             )
-        target = dest / folder_label(source, root)
-        if target.is_symlink() or (target.exists() and not target.is_dir()):
+        if dest_abs in source.parents:
+            if _foreign(source):
+                raise UsageError(
+                    f"{FLAG} {dest} holds the run folder {source}; keep the copies outside "
+                    "the folders the runs train in"
+                )
+            continue  # a copy kept there already: read as it is
+        label = folder_label(source, root)
+        target = dest / label
+        inside = [p for p in paths if Path(p).resolve() in (dest_abs / label).parents]
+        if inside:
+            raise UsageError(
+                f"{FLAG}: the copy {target} would lie in {inside[0]}, where every later "
+                "report of it would count the run twice; keep the copies outside the PATHs"
+            )
+        if target.resolve() != dest_abs / label or (target.exists() and not target.is_dir()):
             raise UsageError(f"{FLAG}: {target} is not a folder of kept metric files")
         if target.is_dir():
-            names = [p.name for p in target.iterdir() if p.name not in layout.METRIC_FILES]
-            foreign = sorted(names, key=lambda n: (n.startswith("."), n))  # hidden ones last
-            if foreign:
-                raise UsageError(
-                    f"{FLAG}: {target} holds {foreign[0]}, so it is a run folder or someone's "
-                    "files, not a kept copy; name another DIR"
-                )
+            note = _replaceable(source, target)
+            if note:
+                notes.append(note)
+                continue
         out[source] = target
-    return out
+    return out, notes
+
+
+def _foreign(folder: Path) -> str | None:
+    """The first file of `folder` that a kept copy does not hold (hidden names last)."""
+    try:
+        names = [p.name for p in folder.iterdir() if p.name not in layout.METRIC_FILES]
+    except OSError as e:
+        raise UsageError(f"{FLAG}: {folder} cannot be read ({e.strerror})") from None
+    return min(names, key=lambda n: (n.startswith("."), n)) if names else None
+
+
+def _replaceable(source: Path, target: Path) -> str | None:
+    """Refuse to replace anything but an earlier copy of this run; None when the copy may be
+    refreshed, or why it is kept as it is (it got further than the run here has)."""
+    foreign = _foreign(target)
+    if foreign:
+        raise UsageError(
+            f"{FLAG}: {target} holds {foreign}, so it is a run folder or someone's files, "
+            "not a kept copy; name another DIR"
+        )
+    if _identity(source) != _identity(target):
+        raise UsageError(
+            f"{FLAG}: {target} is a copy of another run (its config.json differs from "
+            f"{source}'s); name another DIR"
+        )
+    here, kept = _steps(source), _steps(target)
+    if here < kept:
+        return (
+            f"{target} is kept as it is: its {kept:,} steps are more than the {here:,} of "
+            f"{source} (a run started again?)"
+        )
+    return None
+
+
+def _identity(run: Path) -> dict | None:
+    """A run's config without the length it trains to, which extending it changes."""
+    try:
+        config = json.loads((run / layout.CONFIG).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return (
+        {k: v for k, v in config.items() if k != "total_steps"}
+        if isinstance(config, dict)
+        else None
+    )
+
+
+def _steps(run: Path) -> int:
+    return layout.read_status(run).count("steps_done") or 0
 
 
 def keep(kept: dict[Path, Path]) -> None:
     """Copy each run's metric files into its kept folder, which takes the earlier copy's
-    place whole; and each sweep's list of compare commands beside its runs."""
-    commands: dict[Path, bytes] = {}
+    place whole; and beside the runs, each sweep's compare commands added to those kept.
+    Everything is read before anything is written."""
+    files = {
+        target: {name: _complete(source / name) for name in sorted(layout.METRIC_FILES)}
+        for source, target in kept.items()
+    }
+    commands: dict[Path, list[bytes]] = {}
     for source, target in kept.items():
-        files = {name: _complete(source / name) for name in sorted(layout.METRIC_FILES)}
+        listed = _complete(layout.sweep_logs(source.parent) / layout.COMMANDS)
+        path = layout.sweep_logs(target.parent) / layout.COMMANDS
+        if listed is not None and path not in commands:
+            earlier = _complete(path) or b""
+            lines = earlier.splitlines(keepends=True) + listed.splitlines(keepends=True)
+            commands[path] = list(dict.fromkeys(lines))  # a command started again, once
+    for target, contents in files.items():
         target.parent.mkdir(parents=True, exist_ok=True)
+        for stale in target.parent.glob(f".{target.name}.*.new"):
+            shutil.rmtree(stale, ignore_errors=True)  # what a killed keep left
         with atomic_folder(target) as tmp:
-            for name, data in files.items():
+            for name, data in contents.items():
                 if data is not None:
                     atomic_write_bytes(tmp / name, data)
-        listed = _complete(layout.sweep_logs(source.parent) / layout.COMMANDS)
-        if listed is not None:
-            commands[layout.sweep_logs(target.parent) / layout.COMMANDS] = listed
-    for path, data in commands.items():
+    for path, lines in commands.items():
         path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, data)
+        atomic_write_bytes(path, b"".join(lines))
 
 
 def _complete(path: Path) -> bytes | None:
@@ -77,6 +152,8 @@ def _complete(path: Path) -> bytes | None:
         data = path.read_bytes()
     except FileNotFoundError:
         return None
+    except OSError as e:
+        raise UsageError(f"{FLAG}: {path} cannot be read ({e.strerror})") from None
     if path.suffix in (".csv", ".txt") and not data.endswith(b"\n"):
         data = data[: data.rfind(b"\n") + 1]
     return data

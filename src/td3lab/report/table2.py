@@ -133,9 +133,11 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
     def count(first: list[int | None]) -> str:
         return f"{sum(s is not None for s in first)}/{len(first)}"
 
-    def median(first: list[int | None]) -> str:
+    def median(gm: GroupMetrics, first: list[int | None]) -> str:
         m = median_first(first)
-        return "not by the median seed" if m is None else f"{m:,.0f}"
+        if m is not None:
+            return f"{m:,.0f}"
+        return "not by the median seed" + (" yet" if gm.n_finished < gm.n_seeds else "")
 
     def falls(gm: GroupMetrics) -> str:
         return ", ".join("—" if m.milestones.falls is None else str(m.milestones.falls)
@@ -147,9 +149,12 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
             ("group", lambda gm: gm.group.label),
             ("seeds", seeds),
             ("seeds walking", lambda gm: count(gm.walk_steps)),
-            ("first walking evaluation, median step", lambda gm: median(gm.walk_steps)),
+            ("first walking evaluation, median step", lambda gm: median(gm, gm.walk_steps)),
             ("seeds with an evaluation ≥ threshold", lambda gm: count(gm.eval_reach_steps)),
-            ("first evaluation ≥ threshold, median step", lambda gm: median(gm.eval_reach_steps)),
+            (
+                "first evaluation ≥ threshold, median step",
+                lambda gm: median(gm, gm.eval_reach_steps),
+            ),
             (f"evaluations < {fall} after it, per seed", falls),
         ],
         scored,

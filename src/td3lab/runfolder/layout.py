@@ -117,8 +117,15 @@ def is_run_folder(path: Path) -> bool:
 
 
 def find_run_folders(root: Path) -> list[Path]:
-    """Run folders at any depth under `root`, but not inside another run folder."""
-    runs = sorted(p.parent for p in Path(root).rglob(CONFIG) if p.is_file())
+    """Run folders at any depth under `root`, but not inside another run folder nor in a
+    hidden folder (the `.NAME.*.new` a killed atomic copy may leave)."""
+    root = Path(root)
+    runs = sorted(
+        p.parent
+        for p in root.rglob(CONFIG)
+        if p.is_file()
+        and not any(part.startswith(".") for part in p.parent.relative_to(root).parts)
+    )
     return [r for r in runs if not any(o in r.parents for o in runs)]
 
 

@@ -62,8 +62,7 @@ def extension_line(runs: list[Planned]) -> str | None:
 def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
     """What --dry-run prints: the finished runs, then the jobs in the order they start,
     each run with its state, its steps so far, the time it has left at its own rate so far
-    (run.json's steps/s) and its folder; and the time left of the runs that have a rate."""
-    left_total, timed = 0.0, 0
+    (run.json's steps/s) and its folder."""
     for p in runs:
         if p.state == "finished":
             print(f"  {p.label}: finished -> {p.folder}")
@@ -76,14 +75,11 @@ def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
             steps = f", resumes at {done:,}/{p.total_steps:,} steps" if done else ""
             if p.extends_from is not None:
                 steps += f", extends from {p.extends_from:,}"
-            rate = layout.read_status(p.folder).number("steps_per_s") if done else None
-            if rate:
+            rate = layout.read_status(p.folder).number("steps_per_s")
+            if p.state == "unfinished" and rate:
                 left = (p.total_steps - done) / rate
-                left_total, timed = left_total + left, timed + 1
-                steps += f", {duration(left)} left at its {rate:.1f} steps/s so far"
+                steps += f", {duration(left)} left at its {rate:,.1f} steps/s so far"
             print(f"  {i}. {p.label}: {p.state}{steps}{together} -> {p.folder}")
-    if timed > 1:
-        print(f"  left: {duration(left_total)} of training for the {timed} runs with a rate")
 
 
 def print_warnings(runs: list[Planned]) -> None:
