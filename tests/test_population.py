@@ -1,6 +1,8 @@
 """Populations (`algo.population`, `train.population`): K agents as one computation give
 each agent the update it would make alone, and a population run is exact and resumable."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -543,7 +545,12 @@ def test_a_population_is_extended_exactly(reference, tmp_path, capsys):
     assert main([*compare_argv(by_compare), "--dry-run"]) == 0
     printed = capsys.readouterr().out
     assert "extends 3 runs from 1,000 to 1,500 steps" in printed.splitlines()[0]
-    assert printed.count("resumes at 1,000/1,500 steps, extends from 1,000 (population of 3)") == 3
+    planned = re.findall(
+        r"resumes at 1,000/1,500 steps, extends from 1,000, .+ left at its [\d,.]+ steps/s so far "
+        r"\(population of 3\)",
+        printed,
+    )
+    assert len(planned) == 3, printed
     assert snapshot(by_compare) == before
     assert main(compare_argv(by_compare)) == 0
     assert "extends 3 runs from 1,000 to 1,500 steps" in capsys.readouterr().out
