@@ -13,7 +13,7 @@ from td3lab.report.document import Document
 from td3lab.report.figure_sections import Images, figures_section
 from td3lab.report.metrics import aggregates
 from td3lab.report.runs import find_runs, load_run
-from td3lab.report.summary import SUMMARY_FILES, folder_label, label_root, write_summary
+from td3lab.report.summary import SUMMARY_FILES, label_root, write_summary
 from td3lab.runfolder.files import atomic_folder, atomic_write_bytes, atomic_write_text
 from td3lab.runfolder.paths import check_output_folder
 
@@ -93,20 +93,12 @@ def _kept(paths: list[Path], dest: Path, out: Path) -> tuple[list[Path], list[st
     """The runs under `paths`, each read whole first (a damaged one stops everything), then
     copied into `dest`: the copies, for the report to read, and a line per copy kept as it
     was."""
-    report = out.resolve()
-    if report == dest.resolve() or report in dest.resolve().parents:
-        raise UsageError(
-            f"--keep-runs {dest} lies in the report's folder {out}, which a report replaces "
-            "whole; keep the runs beside it"
-        )
     found = find_runs([Path(p) for p in paths])
     for run in found:
         load_run(run)
-    kept, notes = keep.kept_folders(found, list(paths), label_root(paths), dest)
-    keep.keep(kept)
-    # Each run was copied or its copy kept; a run read from inside `dest` is its own copy.
-    root, inside = label_root(paths), dest.resolve()
-    return [r if inside in r.parents else dest / folder_label(r, root) for r in found], notes
+    read, copy, notes = keep.plan(found, list(paths), dest, out)
+    keep.keep(copy)
+    return [read[run] for run in found], notes
 
 
 def _is_report_file(path: Path) -> bool:

@@ -6,12 +6,11 @@ costs the runs' checkpoints, not their evidence."""
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
 from td3lab.errors import UsageError
-from td3lab.report.summary import folder_label
+from td3lab.report.summary import folder_label, label_root
 from td3lab.runfolder import layout
 from td3lab.runfolder.files import atomic_folder, atomic_write_bytes
 from td3lab.runfolder.paths import check_output_folder
@@ -19,21 +18,28 @@ from td3lab.runfolder.paths import check_output_folder
 FLAG = "--keep-runs"
 
 
-def kept_folders(
-    runs: list[Path], paths: list[Path], root: Path | None, dest: Path
-) -> tuple[dict[Path, Path], list[str]]:
-    """{run folder: its copy under `dest`} for the runs to copy, every copy checked before
-    anything is written, and a line for each run whose copy is kept as it is. A copy
-    replaces an earlier copy of the same run that got no further, never another run, a
-    run folder or other files."""
+def plan(
+    runs: list[Path], paths: list[Path], dest: Path, out: Path
+) -> tuple[dict[Path, Path], dict[Path, Path], list[str]]:
+    """Where the report reads each run (its copy under `dest`), which runs to copy there,
+    and a line for each copy kept as it is; every copy checked before anything is written.
+    A copy replaces an earlier copy of the same run that got no further, never another
+    run, a run folder, other files, or the report's own folder."""
     check_output_folder(dest, FLAG)
+    dest_abs, report = dest.resolve(), out.resolve()
+    if report == dest_abs or report in dest_abs.parents:
+        raise UsageError(
+            f"{FLAG} {dest} lies in the report's folder {out}, which a report replaces "
+            "whole; keep the runs beside it"
+        )
+    root = label_root(paths)
     if root is None:
         raise UsageError(
             f"{FLAG}: the runs share no folder but the filesystem's root to name their copies "
             "from; give PATHs under one folder"
         )
-    dest_abs = dest.resolve()
-    out: dict[Path, Path] = {}
+    read: dict[Path, Path] = {}
+    copy: dict[Path, Path] = {}
     notes: list[str] = []
     for run in runs:
         source = Path(run).resolve()
@@ -47,9 +53,10 @@ def kept_folders(
                     f"{FLAG} {dest} holds the run folder {source}; keep the copies outside "
                     "the folders the runs train in"
                 )
-            continue  # a copy kept there already: read as it is
+            read[source] = source  # a copy kept there already: read as it is
+            continue
         label = folder_label(source, root)
-        target = dest / label
+        target = read[source] = dest / label
         inside = [p for p in paths if Path(p).resolve() in (dest_abs / label).parents]
         if inside:
             raise UsageError(
@@ -58,13 +65,12 @@ def kept_folders(
             )
         if target.resolve() != dest_abs / label or (target.exists() and not target.is_dir()):
             raise UsageError(f"{FLAG}: {target} is not a folder of kept metric files")
-        if target.is_dir():
-            note = _replaceable(source, target)
-            if note:
-                notes.append(note)
-                continue
-        out[source] = target
-    return out, notes
+        note = _replaceable(source, target) if target.is_dir() else None
+        if note:
+            notes.append(note)
+        else:
+            copy[source] = target
+    return read, copy, notes
 
 
 def _foreign(folder: Path) -> str | None:
@@ -99,17 +105,9 @@ def _replaceable(source: Path, target: Path) -> str | None:
     return None
 
 
-def _identity(run: Path) -> dict | None:
+def _identity(run: Path) -> dict:
     """A run's config without the length it trains to, which extending it changes."""
-    try:
-        config = json.loads((run / layout.CONFIG).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return (
-        {k: v for k, v in config.items() if k != "total_steps"}
-        if isinstance(config, dict)
-        else None
-    )
+    return {k: v for k, v in layout.read_config(run).items() if k != "total_steps"}
 
 
 def _steps(run: Path) -> int:

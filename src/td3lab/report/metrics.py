@@ -193,10 +193,11 @@ def milestones(
     cut = np.asarray(truncated, dtype=float)
     walking = (returns >= WALKS_RETURN * threshold) & ~(cut >= STANDS_TRUNCATED)
     walk, reach = np.flatnonzero(walking), stats.first_reach(returns, threshold)
+    walk_step = int(step[walk[0]]) if walk.size else None
     if reach is None:
-        return Milestones(int(step[walk[0]]) if walk.size else None)
+        return Milestones(walk_step)
     falls = int(np.sum(returns[reach + 1 :] < FALLS_RETURN * threshold))
-    return Milestones(int(step[walk[0]]) if walk.size else None, int(step[reach]), falls)
+    return Milestones(walk_step, int(step[reach]), falls)
 
 
 def stands(truncated_late: float, return_late: float, threshold: float | None) -> bool:
@@ -277,12 +278,10 @@ class GroupMetrics:
 def median_first(steps: list[int | None]) -> float | None:
     """The median over seeds of the step a milestone came at, a seed that never reached it
     counted as later than any; None when the median seed has not reached it."""
-    x = np.sort([math.inf if s is None else float(s) for s in steps])
-    if not x.size:
+    if not steps:
         return None
-    mid = x.size // 2
-    median = x[mid] if x.size % 2 else (x[mid - 1] + x[mid]) / 2
-    return float(median) if math.isfinite(median) else None
+    median = float(np.median([math.inf if s is None else s for s in steps]))
+    return median if math.isfinite(median) else None
 
 
 def stability_word(std_late: float, drop: float, scale: float) -> str:

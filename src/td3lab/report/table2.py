@@ -126,9 +126,9 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
     if not scored:
         doc.para("No environment here has a positive solved threshold to walk towards.")
         return
-    t = {gm.group.env_id: thresholds[gm.group.env_id] for gm in scored}
-    walk = " / ".join(f"{WALKS_RETURN * v:g}" for v in dict.fromkeys(t.values()))
-    fall = " / ".join(f"{FALLS_RETURN * v:g}" for v in dict.fromkeys(t.values()))
+    levels = dict.fromkeys(thresholds[gm.group.env_id] for gm in scored)
+    walk = " / ".join(f"{WALKS_RETURN * t:g}" for t in levels)
+    fall = " / ".join(f"{FALLS_RETURN * t:g}" for t in levels)
 
     def count(first: list[int | None]) -> str:
         return f"{sum(s is not None for s in first)}/{len(first)}"

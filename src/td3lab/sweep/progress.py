@@ -75,8 +75,9 @@ def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
             steps = f", resumes at {done:,}/{p.total_steps:,} steps" if done else ""
             if p.extends_from is not None:
                 steps += f", extends from {p.extends_from:,}"
-            rate = layout.read_status(p.folder).number("steps_per_s")
-            if p.state == "unfinished" and rate:
+            unfinished = p.state == "unfinished"
+            rate = layout.read_status(p.folder).number("steps_per_s") if unfinished else None
+            if rate:
                 left = (p.total_steps - done) / rate
                 steps += f", {duration(left)} left at its {rate:,.1f} steps/s so far"
             print(f"  {i}. {p.label}: {p.state}{steps}{together} -> {p.folder}")
