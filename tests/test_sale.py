@@ -232,6 +232,15 @@ def test_one_update_is_the_references():
         "policy_delay=1", "actor_lr=1e-3", "critic_lr=2e-3", "encoder_lr=5e-4",
     )  # fmt: skip
     cfg = agent.cfg
+    # A new agent's three encoders, and each network and its target, are equal: set them
+    # apart, or feeding the target from the wrong encoder would pass unseen.
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        for mlp in (agent.fixed_encoder.zs_net, agent.fixed_encoder.zsa_net,
+                    agent.fixed_encoder_target.zs_net, agent.fixed_encoder_target.zsa_net,
+                    agent.actor_target.net, agent.critics_target.net):  # fmt: skip
+            for t in (*mlp.weights, *mlp.biases):
+                t.add_(0.1 * torch.randn(t.shape, generator=g))
     enc, fixed, fixed_t = (RefEncoder(OBS, ACT, Z, hd) for _ in range(3))
     actor, actor_t = RefActor(OBS, ACT, Z, hd), RefActor(OBS, ACT, Z, hd)
     critic, critic_t = RefCritic(OBS, ACT, Z, hd), RefCritic(OBS, ACT, Z, hd)
