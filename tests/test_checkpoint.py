@@ -499,6 +499,48 @@ def test_a_run_is_neither_shortened_nor_extended_past_an_odd_final_evaluation(tm
         assert r.returncode == 2, r.stderr
         assert r.stderr.count("\n") == 1 and reason in r.stderr, r.stderr
         assert snapshot(run) == before
+    # killed while it wrote its final checkpoint: the evaluation at 600 (and the best policy
+    # it saved) are on disk, though the latest checkpoint is from before it
+    layout.list_checkpoints(run)[-1].unlink()
+    assert layout.resume_step(run) < 600
+    before = snapshot(run)
+    r = run_cli("train", "--resume", str(run), "--total-steps", "1000")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "eval_every=500" in r.stderr and snapshot(run) == before
+
+
+def add_column(path, name):
+    """A log as a newer td3lab, with one more column, writes it."""
+    lines = path.read_text().splitlines()
+    path.write_text("".join(f"{line},{name if i == 0 else ''}\n" for i, line in enumerate(lines)))
+
+
+def test_an_extension_that_cannot_go_on_changes_nothing(tmp_path):
+    """A diverged run (extended, it would diverge again at the same step) and a log with a
+    column this td3lab does not write are refused in one line, exit 2, before any file of
+    the run changes (here: a kill's leftover temporary file, which resuming removes)."""
+    import json
+
+    run = tmp_path / "run"
+    r = train_tiny(run, 500)
+    assert r.returncode == 0, r.stderr
+    (run / ".config.json.1234.tmp").write_text("{")
+    status_file = run / layout.STATUS
+    status = json.loads(status_file.read_text())
+    cases = (
+        (lambda: status_file.write_text(json.dumps(
+            {**status, "status": "diverged", "diverged_at_step": 400})),
+         "diverged at step 400"),
+        (lambda: (status_file.write_text(json.dumps(status)),
+                  add_column(run / "train.csv", "newer")),
+         "columns this td3lab does not write (newer)"),
+    )  # fmt: skip
+    for change, reason in cases:
+        change()
+        before = snapshot(run)
+        r = run_cli("train", "--resume", str(run), "--total-steps", "1000")
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert reason in r.stderr and snapshot(run) == before, r.stderr
 
 
 def test_a_resumed_run_keeps_the_precision_it_trained_with(tmp_path):
@@ -537,3 +579,14 @@ def test_a_resumed_run_keeps_the_precision_it_trained_with(tmp_path):
     status_file.write_text(json.dumps({**status, "precision": "fp16"}))
     r = run_cli("train", "--resume", str(run))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "fp16" in r.stderr, r.stderr
+
+    status_file.write_text("{")  # unreadable: what it trained in is unknown, and said so
+    trainer = Trainer.open_run(run, progress=False)
+    try:
+        assert trainer.agent.precision == here
+        assert trainer.notes == [
+            f"run.json is not valid JSON, so the arithmetic it trained with is unknown; "
+            f"resuming in {here}, what precision=auto picks here"
+        ]
+    finally:
+        trainer.close_logs()

@@ -1,5 +1,6 @@
 import csv
 
+import pytest
 import torch
 from conftest import SMALL, run_cli
 
@@ -71,7 +72,17 @@ def test_training_on_pendulum_stores_no_terminal(tmp_path):
     assert len(rows(tmp_path / "episodes.csv")) == 2  # 200-step episodes
 
 
-def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "extra",
+    [
+        [],
+        # SALE refreshes the encoder the policy acts through at a target update, which
+        # here falls on critic-only updates too (every 5th of policy_delay 2)
+        ["sale=true", "sale_hidden=[16,16]", "sale_dim=8", "target_update_every=5"],
+    ],
+    ids=["td3", "sale-target-updates-between-actor-updates"],
+)
+def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch, extra):
     # The step after a critic-only update is collected before that update runs: the run must
     # be the one a strictly ordered loop gives, row for row and weight for weight, across
     # evaluations, checkpoints and episode ends that fall on either step of a pair.
@@ -80,6 +91,7 @@ def test_collecting_ahead_is_the_same_run(tmp_path, monkeypatch):
         "eval_episodes=2",
         "checkpoint_every=250",
         "log_every=25",
+        *extra,
     ]
     ahead = []
     original = Loop._can_collect_ahead

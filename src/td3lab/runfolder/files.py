@@ -151,13 +151,14 @@ def _complete_lines(path: Path) -> list[bytes]:
     return [line for line in lines if line.endswith(b"\n")]
 
 
-def complete_rows(path: Path) -> int:
-    """Rows of a CSV that end in a newline, header excluded (0 for a missing file)."""
-    return max(0, len(_complete_lines(path)) - 1)
-
-
 def truncate_rows(path: Path, header: list[str], rows: int) -> None:
     """Keep the header and the first `rows` complete rows: what a checkpoint had seen."""
+    atomic_write_bytes(Path(path), truncated_rows(path, header, rows))
+
+
+def truncated_rows(path: Path, header: list[str], rows: int) -> bytes:
+    """What `truncate_rows` writes, or the UsageError it would refuse with, writing nothing:
+    a log with fewer rows, or with columns of a newer td3lab."""
     path = Path(path)
     lines = _complete_lines(path)
     if not lines:
@@ -166,8 +167,7 @@ def truncate_rows(path: Path, header: list[str], rows: int) -> None:
         lines = [buf.getvalue().encode()]
     if len(lines) - 1 < rows:
         raise UsageError(f"{path} has {len(lines) - 1} rows, its checkpoint saw {rows}")
-    lines = _with_header(path, lines[: rows + 1], header)
-    atomic_write_bytes(path, b"".join(lines))
+    return b"".join(_with_header(path, lines[: rows + 1], header))
 
 
 def _with_header(path: Path, lines: list[bytes], header: list[str]) -> list[bytes]:

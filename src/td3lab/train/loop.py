@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from td3lab.algo.agent import TD3Agent
+from td3lab.algo.agent import TD3Agent, target_update_due
 from td3lab.algo.population import PopulationAgent
 from td3lab.algo.td3 import Batch
 from td3lab.errors import Diverged, RunFailed
@@ -224,14 +224,17 @@ class Loop:
 
     def _can_collect_ahead(self) -> bool:
         """Whether the next step may be collected before this step's update: the update
-        leaves the actor as it is (not an actor update), and nothing between the two steps
-        reads the critics or saves the run (an evaluation, a checkpoint, a stop). Never
-        with LAP: a batch is sampled only after the last update wrote its priorities."""
-        cfg, step = self.cfg, self.step
+        leaves the policy as it is (not an actor update, nor with SALE a target update,
+        which refreshes the encoder the actor acts through), and nothing between the two
+        steps reads the critics or saves the run (an evaluation, a checkpoint, a stop).
+        Never with LAP: a batch is sampled only after the last update wrote its
+        priorities."""
+        cfg, step, agent = self.cfg, self.step, self.agent
         return (
             not cfg.lap
             and cfg.train_freq == 1
-            and not self.agent.actor_update_due()
+            and not agent.actor_update_due()
+            and not (cfg.sale and target_update_due(cfg, agent.updates + 1, False))
             and step < cfg.total_steps
             and not self._eval_due(step)
             and not self._checkpoint_due(step)

@@ -18,7 +18,7 @@ from td3lab.config import Config, from_dict
 from td3lab.errors import StateError, UsageError
 from td3lab.runfolder import checkpoint as ckpt
 from td3lab.runfolder import layout
-from td3lab.runfolder.files import complete_rows, read_csv, truncate_rows
+from td3lab.runfolder.files import read_csv, truncate_rows, truncated_rows
 from td3lab.train.envs import env_id_from_file
 from td3lab.train.runinfo import resolve_device
 
@@ -56,11 +56,18 @@ def open_run(
     cfg = from_dict(values)
     env_id_from_file(cfg.env_id, run / layout.CONFIG, env_id)
     old_total = cfg.total_steps
+    status = layout.read_status(run)
     if total_steps is not None and total_steps != old_total:
         check_extension(cfg, total_steps, layout.resume_step(run), run)
+        if status.text("status") == "diverged":
+            at = status.count("diverged_at_step")
+            raise UsageError(
+                f"{run} diverged{f' at step {at:,}' if at is not None else ''}: extended, it "
+                "would diverge again there (docs/checkpoints.md, Divergence)"
+            )
         # The new total checked as any config's is.
         cfg = from_dict({**values, "total_steps": total_steps})
-    precision, compile, notes = kept_arithmetic(cfg, layout.read_status(run), run)
+    precision, compile, notes = kept_arithmetic(cfg, status, run)
     trainer = make(cfg, run, progress=progress, precision=precision, compile=compile)
     trainer.notes += notes
     if cfg.total_steps != old_total:
@@ -88,13 +95,11 @@ def open_run(
 
 
 def check_logs(run: Path, rows: dict[str, int]) -> None:
-    """Refuse a CSV of the run shorter than its checkpoint saw (`rows`), naming it."""
-    for name in layout.LOGS:
-        on_disk = complete_rows(layout.log_path(run, name))
-        if on_disk < rows[name]:
-            raise UsageError(
-                f"{layout.log_path(run, name)} has {on_disk} rows, its checkpoint saw {rows[name]}"
-            )
+    """Refuse a CSV of the run that `settle` could not cut to the `rows` its checkpoint saw
+    (too short, or with columns this td3lab does not write), naming it, before any file
+    changes."""
+    for name, header in layout.LOGS.items():
+        truncated_rows(layout.log_path(run, name), header, rows[name])
 
 
 def load_checkpoint(path: Path, cfg: Config, run: Path, load: Callable[[Any], None]) -> None:
@@ -187,12 +192,20 @@ def check_extension(cfg: Config, total_steps: int, done: int, run: Path) -> None
             f"{run} trains to {old:,} steps ({done:,} done); --total-steps {total_steps:,} "
             "would shorten it, and a run can only be extended"
         )
-    if total_steps > old and done >= old and cfg.eval_episodes > 0 and old % cfg.eval_every:
+    odd_end = total_steps > old and cfg.eval_episodes > 0 and old % cfg.eval_every
+    if odd_end and (done >= old or _evaluated_at(run, old)):
         raise UsageError(
             f"{run} cannot be extended exactly: it evaluated at its end, step {old:,}, no "
             f"multiple of eval_every={cfg.eval_every:,}; a run trained to {total_steps:,} "
             "from the start has no evaluation there"
         )
+
+
+def _evaluated_at(run: Path, step: int) -> bool:
+    """Whether evals.csv has a row at `step`, though the latest checkpoint may predate it (a
+    kill during the final checkpoint): the best policy that evaluation saved is on disk."""
+    path = layout.log_path(run, "evals")
+    return path.is_file() and any(row.get("step") == str(step) for row in read_csv(path))
 
 
 def kept_arithmetic(
@@ -207,6 +220,11 @@ def kept_arithmetic(
     path, recorded = run / layout.STATUS, status.values or {}
     device = resolve_device(cfg.device)
     precision, compile, notes = None, None, []
+    if status.values is None and cfg.precision == "auto" and layout.list_checkpoints(run):
+        notes.append(
+            f"{status.problem}, so the arithmetic it trained with is unknown; resuming in "
+            f"{fast.resolve_precision('auto', device)}, what precision=auto picks here"
+        )
     if "precision" in recorded:
         value = recorded["precision"]
         if value not in ("fp32", "bf16"):
