@@ -532,8 +532,9 @@ def test_a_population_is_extended_exactly(reference, tmp_path, capsys):
     argv = compare_argv(short)
     argv[argv.index("--total-steps") + 1] = "1000"
     assert main(argv) == 0
-    by_compare = tmp_path / "by_compare"
+    by_compare, half = tmp_path / "by_compare", tmp_path / "half"
     shutil.copytree(short, by_compare)
+    shutil.copytree(short, half)
     capsys.readouterr()
 
     folders = [str(short / name) for name in MEMBER_NAMES]
@@ -559,3 +560,16 @@ def test_a_population_is_extended_exactly(reference, tmp_path, capsys):
         status = layout.read_status(by_compare / name)
         assert status.finished(1500) and status.get("population") == MEMBER_NAMES
         assert status.get("resumed_from_step") == 1000
+
+    # a kill between two members' config.json writes: the first is at 1,500 already
+    first = half / MEMBER_NAMES[0]
+    layout.write_config(first, {**layout.read_config(first), "total_steps": 1500})
+    folders = [str(half / name) for name in MEMBER_NAMES]
+    assert main(["train", "--resume", *folders, "--no-progress"]) == 2
+    assert capsys.readouterr().err == (
+        "td3lab: error: these runs train to 1,000 and 1,500 steps: their extension was "
+        "interrupted; finish it with --total-steps 1500\n"
+    )
+    assert main(["train", "--resume", *folders, "--total-steps", "1500", "--no-progress"]) == 0
+    assert f"extending {', '.join(folders)} from 1,000 to 1,500 steps" in capsys.readouterr().err
+    assert_same_runs(reference, half, MEMBER_NAMES)

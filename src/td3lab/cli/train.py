@@ -246,7 +246,8 @@ def _train_population(runs: list[Path], args: argparse.Namespace) -> int:
     for note in population.notes:
         print(f"td3lab: warning: {note}", file=sys.stderr)
     names = ", ".join(str(r) for r in runs)
-    extended = population.members[0].extended_from
+    # A member may be at the new total already (an interrupted extension).
+    extended = next((m.extended_from for m in population.members if m.extended_from), None)
     if extended is not None:
         print(
             f"td3lab: extending {names} from {extended:,} to {population.cfg.total_steps:,} steps",

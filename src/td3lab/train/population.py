@@ -66,6 +66,14 @@ class Population(Loop):
             c if total_steps is None else replace(c, total_steps=total_steps) for c in configs
         ]
         if not can_share(shared):
+            totals = sorted({c.total_steps for c in configs})
+            longest = [replace(c, total_steps=totals[-1]) for c in configs]
+            if total_steps is None and len(totals) > 1 and can_share(longest):
+                raise UsageError(
+                    f"these runs train to {' and '.join(f'{t:,}' for t in totals)} steps: "
+                    "their extension was interrupted; finish it with --total-steps "
+                    f"{totals[-1]}"
+                )
             raise UsageError(
                 "these runs cannot train as one population: their configs differ in more "
                 "than the per-agent fields (seed, learning rates, tau, gamma, noise)"
