@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-# The main job: the paper's comparison, every preset over three seeds, then the report.
+# The main job: the paper's comparison, its five presets over three seeds, then the report.
 ALGOS ?= ddpg,td3-1c,td3,td3-3c,td3-new-layers
 SEEDS ?= 0,1,2
 ENV ?= BipedalWalker-v3
@@ -31,10 +31,13 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 # Rerunning skips finished runs and resumes unfinished ones from their checkpoints.
+# The report is written also when a run failed or diverged (compare exits 1; a rerun skips
+# a diverged run and exits 1 again), not after a refusal (2) or an interrupt.
 train: $(STAMP)
 	$(BIN)/td3lab compare --algos $(ALGOS) --seeds $(SEEDS) --env $(ENV) \
-		--total-steps $(STEPS) --out $(OUT) --workers $(WORKERS) --population $(POPULATION)
-	$(BIN)/td3lab report $(OUT)
+		--total-steps $(STEPS) --out $(OUT) --workers $(WORKERS) --population $(POPULATION); \
+	status=$$?; if [ $$status -le 1 ]; then $(BIN)/td3lab report $(OUT) || exit $$?; fi; \
+	exit $$status
 
 # The tests use one thread each (tests/conftest.py), so one worker per core; a test file's
 # tests stay in one worker only where they share a module fixture (xdist_group); the

@@ -237,7 +237,7 @@ def test_without_ray_one_line_says_how_to_install(tmp_path, monkeypatch, capsys)
     out = tmp_path / "sweep"
     assert main(["compare", "--algos", "td3", "--backend", "ray", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "pip install 'td3lab[ray]'" in err, err
+    assert err.count("\n") == 1 and "pip install -c constraints.txt -e '.[ray]'" in err, err
     assert not out.exists()
 
 

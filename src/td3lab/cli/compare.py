@@ -79,7 +79,10 @@ def run_compare(args: argparse.Namespace) -> int:
     return local.run(options(args), command=job_arguments)
 
 
-RAY_INSTALL_HINT = "--backend ray needs Ray, an optional extra: pip install 'td3lab[ray]'"
+RAY_INSTALL_HINT = (
+    "--backend ray needs Ray, an optional extra: from td3lab's folder, "
+    "pip install -c constraints.txt -e '.[ray]'"
+)
 
 
 def ray_backend() -> Any:

@@ -34,6 +34,8 @@ def _field_lines() -> str:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from td3lab.config import PRESETS
+
     fields = _field_lines()
     p = sub.add_parser(
         "train",
@@ -45,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog="config fields for --set:\n" + fields,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--algo", help="preset: ddpg, td3-1c, td3, td3-3c, td3-new-layers")
+    p.add_argument("--algo", help=f"preset: {', '.join(PRESETS)}")
     p.add_argument("--config", type=Path, help="TOML config file (see configs/)")
     p.add_argument(
         "--env",
