@@ -23,7 +23,8 @@ from td3lab.errors import UsageError
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """A temporary path beside `path` to write to; on success it is fsynced and renamed
-    over `path`, on any failure removed. Readers only ever see a complete file."""
+    over `path`, and the folder fsynced so that the rename survives a power loss too; on
+    any failure it is removed. Readers only ever see a complete file."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -32,6 +33,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
         os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide run files from other users
         fsync_path(Path(tmp))
         os.replace(tmp, path)
+        fsync_path(path.parent)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
