@@ -898,6 +898,34 @@ def test_a_walker_that_stands_is_called_so(tmp_path: Path) -> None:
     assert rows["td3-3c0"]["stands"] == "True" and rows["td30"]["stands"] == "False"
 
 
+def test_standing_is_asked_only_where_the_time_limit_means_failure(tmp_path: Path) -> None:
+    """On InvertedPendulum-v5 a solved run scores 1,000 with every episode cut by the time
+    limit: it reaches the threshold and "walks" by its return alone, and does not stand;
+    a BipedalWalker-v3 run logged before the time-limit share has no `stands` value."""
+    from conftest import drop_column
+
+    n = 200
+    for seed in (0, 1, 2):
+        run = tmp_path / "pendulum" / f"td3__seed{seed}"
+        write_run(run, "td3", seed, np.full(n, 1000.0), np.full(20, 1000.0), truncated=1.0)
+        cfg = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**cfg, "env_id": "InvertedPendulum-v5"}))
+    old = tmp_path / "walker" / "td3-3c__seed0"
+    write_run(old, "td3-3c", 0, np.full(n, -50.0), np.full(20, -50.0), truncated=1.0)
+    drop_column(old / "evals.csv", "truncated_fraction")
+    result = build_report([tmp_path], out=tmp_path / "report", reps=50)
+    md = result.markdown.read_text()
+    assert not [line for line in md.splitlines() if line.startswith("|") and "stand" in line]
+    assert "Standing, not walking" not in md
+    with open(tmp_path / "report" / "summary.csv") as f:
+        rows = {r["env_id"] + r["seed"]: r for r in csv.DictReader(f)}
+    for seed in (0, 1, 2):
+        row = rows[f"InvertedPendulum-v5{seed}"]
+        assert row["stands"] == "" and float(row["truncated_fraction_last_20pct"]) == 1.0
+        assert row["first_walking_eval_step"] == row["first_eval_step_at_threshold"] == "1000"
+    assert rows["BipedalWalker-v30"]["stands"] == ""
+
+
 def test_walking_milestones_of_a_scripted_run() -> None:
     """The first walking evaluation (≥ 250 with under half cut by the time limit: a slow
     walker that runs out the clock does not count), the first at 300, and the evaluations
@@ -968,4 +996,4 @@ def test_runs_written_before_the_time_limit_column_still_report(tmp_path: Path) 
     assert (out / "report.md").is_file() and not (out / "truncated.png").exists()
     with open(out / "summary.csv") as f:
         (row,) = csv.DictReader(f)
-    assert row["truncated_fraction_last_20pct"] == "" and row["stands"] == "False"
+    assert row["truncated_fraction_last_20pct"] == "" and row["stands"] == ""

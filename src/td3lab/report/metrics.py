@@ -33,6 +33,14 @@ STABILITY_LOWEST = "Low"
 # would otherwise call stable. A group stands when most of its seeds do.
 STANDS_TRUNCATED = 0.5
 STANDS_RETURN = 0.5
+# Where an episode that succeeds ends by termination (the course's end, a landing, the
+# flag), so that one cut by the time limit failed. Elsewhere (InvertedPendulum, HalfCheetah)
+# a good episode runs out the clock: its time-limit share says nothing of success, so
+# walking is read off the return alone and no run stands.
+TIME_LIMIT_FAILS = frozenset(
+    {"BipedalWalker-v3", "BipedalWalkerHardcore-v3", "LunarLanderContinuous-v3",
+     "MountainCarContinuous-v0"}
+)  # fmt: skip
 
 # Milestones read off the evaluations (the issues' own criteria, as fractions of the solved
 # threshold: 250 and 200 on BipedalWalker-v3's 300). A run first *walks* at an evaluation
@@ -98,7 +106,7 @@ class RunMetrics:
     overestimation_min: float
     critic_disagreement: float
     truncated_late: float  # mean share of time-limit endings in the last 20%'s evaluations
-    stands: bool
+    stands: bool | None  # None: not measured, or not a question here (`stands`)
     milestones: Milestones
 
 
@@ -143,6 +151,9 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
     if threshold is not None:
         reach = stats.first_reach(stats.full_window_mean(returns, TRAIN_LAST), threshold)
 
+    cut = ev["truncated_fraction"]
+    if run.env_id not in TIME_LIMIT_FAILS:  # the return alone says whether it walks
+        cut = np.full_like(cut, NAN)
     bias = ev["q_estimate"] - ev["discounted_return"]
     bias_min = ev["q_min_estimate"] - ev["discounted_return"]
     return RunMetrics(
@@ -167,8 +178,10 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
         overestimation_min=_finite_mean(bias_min),
         critic_disagreement=_finite_mean(tr["critic_disagreement"]) if run.n_critics > 1 else NAN,
         truncated_late=truncated_late,
-        stands=stands(truncated_late, float(np.mean(late)) if late.size else NAN, threshold),
-        milestones=milestones(ev["step"], evals, ev["truncated_fraction"], threshold),
+        stands=stands(truncated_late, float(np.mean(late)) if late.size else NAN, threshold)
+        if run.env_id in TIME_LIMIT_FAILS
+        else None,
+        milestones=milestones(ev["step"], evals, cut, threshold),
     )
 
 
@@ -200,13 +213,13 @@ def milestones(
     return Milestones(walk_step, int(step[reach]), falls)
 
 
-def stands(truncated_late: float, return_late: float, threshold: float | None) -> bool:
-    """Whether late evaluations mostly end by the time limit far below the threshold."""
-    if threshold is None or threshold <= 0:
-        return False  # nothing to be far below (Pendulum's episodes all end by the clock)
-    return bool(
-        truncated_late > STANDS_TRUNCATED and return_late < STANDS_RETURN * threshold
-    )  # NaN compares False: unmeasured is not standing
+def stands(truncated_late: float, return_late: float, threshold: float | None) -> bool | None:
+    """Whether late evaluations mostly end by the time limit far below the threshold; None
+    where that is unmeasured (no share logged, no late evaluation) or there is no threshold
+    to be far below (Pendulum's episodes all end by the clock)."""
+    if threshold is None or threshold <= 0 or not np.isfinite([truncated_late, return_late]).all():
+        return None
+    return bool(truncated_late > STANDS_TRUNCATED and return_late < STANDS_RETURN * threshold)
 
 
 @dataclass
@@ -256,7 +269,7 @@ class GroupMetrics:
 
     @property
     def n_standing(self) -> int:
-        return sum(m.stands for m in self.runs)
+        return sum(bool(m.stands) for m in self.runs)
 
     @property
     def stands(self) -> bool:

@@ -163,7 +163,8 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
         f"A run walks at its first evaluation with a mean return of at least {walk} "
         f"({WALKS_RETURN:.3g} of the threshold) and under {STANDS_TRUNCATED:.0%} of its "
         "episodes cut by the time limit. A median counts a seed that never got there as later "
-        "than any, so it says when most seeds had. After a run's first evaluation at the "
+        "than any (with an even number of seeds it lies midway between the two middle "
+        "seeds' steps). After a run's first evaluation at the "
         f"threshold, the last column counts its evaluations below {fall} "
         f"({FALLS_RETURN:.3g} of the threshold); — where it never reached the threshold."
     )
