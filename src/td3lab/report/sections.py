@@ -18,6 +18,7 @@ from td3lab.report.metrics import (
     STABILITY_WORDS,
     STANDS_RETURN,
     STANDS_TRUNCATED,
+    TIME_LIMIT_FAILS,
     TRAIN_LAST,
     Aggregate,
     GroupMetrics,
@@ -257,8 +258,9 @@ def definitions(doc: Document, window: int) -> None:
             "evaluation's episodes that the time limit cut, rather than a terminal state) over "
             f"the evaluations after {late} of the steps. A run **stands** when that share is "
             f"over {STANDS_TRUNCATED:.0%} and those evaluations' mean return is below "
-            f"{STANDS_RETURN:.0%} of the threshold; a group's stability word says "
-            '"(stands)" when most of its seeds stand.',
+            f"{STANDS_RETURN:.0%} of the threshold, asked only where a successful episode "
+            f"ends before the time limit ({', '.join(sorted(TIME_LIMIT_FAILS))}); a group's "
+            'stability word says "(stands)" when most of its seeds stand.',
             "**Steps / time to threshold**: `step` and `wall_time` of the first episode at "
             f"which the mean of the last {TRAIN_LAST} training returns (a full window) is ≥ the "
             "threshold.",

@@ -11,6 +11,7 @@ from td3lab.report.metrics import (
     FALLS_RETURN,
     LAST_FRACTION,
     STANDS_TRUNCATED,
+    TIME_LIMIT_FAILS,
     TRAIN_LAST,
     WALKS_RETURN,
     GroupMetrics,
@@ -161,10 +162,11 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
     )
     doc.para(
         f"A run walks at its first evaluation with a mean return of at least {walk} "
-        f"({WALKS_RETURN:.3g} of the threshold) and under {STANDS_TRUNCATED:.0%} of its "
-        "episodes cut by the time limit. A median counts a seed that never got there as later "
-        "than any (with an even number of seeds it lies midway between the two middle "
-        "seeds' steps). After a run's first evaluation at the "
+        f"({WALKS_RETURN:.3g} of the threshold) and, where a successful episode ends before "
+        f"the time limit ({', '.join(sorted(TIME_LIMIT_FAILS))}), under "
+        f"{STANDS_TRUNCATED:.0%} of its episodes cut by it. A median counts a seed that "
+        "never got there as later than any (with an even number of seeds it lies midway "
+        "between the two middle seeds' steps). After a run's first evaluation at the "
         f"threshold, the last column counts its evaluations below {fall} "
         f"({FALLS_RETURN:.3g} of the threshold); — where it never reached the threshold."
     )

@@ -33,11 +33,11 @@ def atomic_path(path: Path) -> Iterator[Path]:
         os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide run files from other users
         fsync_path(Path(tmp))
         os.replace(tmp, path)
-        fsync_path(path.parent)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+    _fsync_folder(path.parent)
 
 
 @contextlib.contextmanager
@@ -58,10 +58,10 @@ def atomic_folder(path: Path) -> Iterator[Path]:
             shutil.rmtree(tmp)  # the old folder, now under the temporary name
         else:
             os.rename(tmp, path)
-        fsync_path(path.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    _fsync_folder(path.parent)
 
 
 def fsync_path(path: Path) -> None:
@@ -71,6 +71,13 @@ def fsync_path(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """The rename's durability, at best: the new file is in place whatever this says, and
+    some filesystems (FUSE, network mounts) refuse to fsync a folder."""
+    with contextlib.suppress(OSError):
+        fsync_path(folder)
 
 
 def _exchange(a: Path, b: Path) -> None:

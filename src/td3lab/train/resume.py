@@ -8,6 +8,7 @@ other fault of a checkpoint or of the folder is refused before a file is changed
 
 from __future__ import annotations
 
+import csv
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -205,7 +206,10 @@ def _evaluated_at(run: Path, step: int) -> bool:
     """Whether evals.csv has a row at `step`, though the latest checkpoint may predate it (a
     kill during the final checkpoint): the best policy that evaluation saved is on disk."""
     path = layout.log_path(run, "evals")
-    return path.is_file() and any(row.get("step") == str(step) for row in read_csv(path))
+    try:
+        return path.is_file() and any(row.get("step") == str(step) for row in read_csv(path))
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise UsageError(f"{path} cannot be read ({e})") from None
 
 
 def kept_arithmetic(
