@@ -151,9 +151,13 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
     if threshold is not None:
         reach = stats.first_reach(stats.full_window_mean(returns, TRAIN_LAST), threshold)
 
-    cut = ev["truncated_fraction"]
-    if run.env_id not in TIME_LIMIT_FAILS:  # the return alone says whether it walks
-        cut = np.full_like(cut, NAN)
+    # Elsewhere the return alone says whether it walks, and standing is no question.
+    time_limit_fails = run.env_id in TIME_LIMIT_FAILS
+    cut = (
+        ev["truncated_fraction"]
+        if time_limit_fails
+        else np.full_like(ev["truncated_fraction"], NAN)
+    )
     bias = ev["q_estimate"] - ev["discounted_return"]
     bias_min = ev["q_min_estimate"] - ev["discounted_return"]
     return RunMetrics(
@@ -179,7 +183,7 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
         critic_disagreement=_finite_mean(tr["critic_disagreement"]) if run.n_critics > 1 else NAN,
         truncated_late=truncated_late,
         stands=stands(truncated_late, float(np.mean(late)) if late.size else NAN, threshold)
-        if run.env_id in TIME_LIMIT_FAILS
+        if time_limit_fails
         else None,
         milestones=milestones(ev["step"], evals, cut, threshold),
     )
