@@ -173,6 +173,32 @@ def test_evaluation_and_the_best_policy_use_the_kept_policy(tmp_path):
     np.testing.assert_allclose(from_export.policy(obs), agent.eval_policy(obs), rtol=1e-6)
 
 
+def test_with_sale_files_keep_the_kept_policy_and_the_critics_own_encoder(tmp_path):
+    """With SALE the kept policy reads the kept fixed encoder, while the online critics read
+    the current one: eval's Q estimates from a checkpoint or a best policy are the critics'
+    own (as in training's evaluations), and its actions and export are the kept policy's."""
+    cfg = config("sale=true", "sale_dim=4", "sale_hidden=[8]", "network.hidden=[16,16]")
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    trainer.run()
+    agent = trainer.agent
+    kept, online = agent.kept["fixed_encoder"].state_dict(), agent.fixed_encoder.state_dict()
+    assert any(not torch.equal(kept[k], online[k]) for k in kept)  # they differ by now
+    obs = np.array([[0.5, -0.2, 0.3], [-0.9, 0.1, 1.5]], dtype=np.float32)
+    obs_t, act_t = torch.as_tensor(obs), torch.tensor([[0.7], [-1.2]])
+    best = tmp_path / "best.safetensors"
+    save_policy(best, agent, cfg, {"step": 1, "return_mean": 0.0})
+    for path in (layout.list_checkpoints(tmp_path / "run")[-1], best):
+        _, loaded, _ = load_agent(path)
+        torch.testing.assert_close(loaded.q_values(obs_t, act_t), agent.q_values(obs_t, act_t),
+                                   rtol=0, atol=0)  # fmt: skip
+        for o in obs:
+            np.testing.assert_array_equal(loaded.eval_policy(o), agent.eval_policy(o))
+        out = tmp_path / f"export-{path.stem}.safetensors"
+        _, exported, _ = load_agent(export_policy(loaded, cfg, [-2.0], [2.0], out))
+        for o in obs:
+            np.testing.assert_allclose(exported.policy(o), agent.eval_policy(o), rtol=1e-5)
+
+
 # ---------------------------------------------------------------- resume
 def rows(path):
     with open(path) as f:
@@ -212,7 +238,7 @@ def test_resume_mid_assessment_is_exact(tmp_path, monkeypatch):
     _, last, _ = load_agent(
         layout.list_checkpoints(tmp_path / "full")[-1]
     )  # eval --checkpoint last
-    for name, value in last.actor.state_dict().items():
+    for name, value in last.eval_modules()["actor"].state_dict().items():
         assert torch.equal(value, kept[name]), name
 
     # Stopped by a signal at step 450 (mid-episode, mid-assessment), then resumed.
@@ -278,7 +304,7 @@ def test_inconsistent_assessment_is_refused_before_loading(tmp_path, key, value,
 
 
 # ---------------------------------------------------------------- what cannot combine
-def test_policy_checkpoints_refuse_train_freq_and_populations(tmp_path):
+def test_policy_checkpoints_refuse_train_freq_and_populations(tmp_path, capsys):
     with pytest.raises(UsageError, match="train_freq must be 1"):
         config("train_freq=2")
     cfg = config()
@@ -297,3 +323,16 @@ def test_policy_checkpoints_refuse_train_freq_and_populations(tmp_path):
     for mode in ("auto", "off"):
         args.population = mode
         assert [len(job) for job in sweep_jobs.populations(runs, args)] == [1, 1]
+    # `train --resume A B` on such folders: one line, nothing written
+    from td3lab.cli import main
+
+    folders = []
+    for s in (0, 1):
+        folder = tmp_path / f"pc{s}"
+        folder.mkdir()
+        layout.write_config(folder, dataclasses.replace(cfg, seed=s).to_dict())
+        folders.append(folder)
+    assert main(["train", "--resume", *map(str, folders), "--no-progress"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "cannot train as one population: policy_checkpoints trains each run alone" in line
+    assert [sorted(p.name for p in f.iterdir()) for f in folders] == [["config.json"]] * 2

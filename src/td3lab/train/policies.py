@@ -21,6 +21,10 @@ from td3lab.train.envs import env_id_from_file, make_env
 from td3lab.train.memory import check_fits
 
 POLICY_NETWORKS = ("actor", "critics")
+# With SALE and policy checkpoints, the fixed encoder the online critics read, beside the
+# kept one the policy reads (`fixed_encoder`): a policy file's Q estimates are then the
+# critics' own, as in training's evaluations.
+CRITIC_ENCODER = "critic_encoder"
 
 
 def policy_networks(cfg: Config) -> tuple[str, ...]:
@@ -36,6 +40,8 @@ def save_policy(path: Path, agent: TD3Agent, cfg: Config, info: dict[str, Any]) 
     saved under the online names."""
     modules = {"critics": agent.critics, **agent.eval_modules()}
     networks = {k: dict(modules[k].state_dict()) for k in policy_networks(cfg)}
+    if agent.kept and agent.encoders is not None:  # the critics read the current z_s
+        networks[CRITIC_ENCODER] = dict(agent.encoders.fixed_encoder.state_dict())
     ckpt.write_state(path, ckpt.POLICY_FORMAT, cfg, {"agent": networks}, info=info)
 
 
@@ -75,8 +81,9 @@ def load_agent(
     path: Path, device: torch.device | None = None, env_id: str | None = None
 ) -> tuple[Config, TD3Agent, ckpt.Loaded]:
     """A TD3Agent with the actor and critics of a checkpoint, best-policy or exported file.
-    With policy checkpoints the actor is the kept policy (a checkpoint's `kept_actor`, a
-    best policy's `actor`), and the agent keeps it, so that it acts and evaluates with it.
+    With policy checkpoints the agent keeps the kept policy (a checkpoint's `kept_actor`, a
+    best policy's `actor`) and evaluates, records and exports with it; its critics read the
+    fixed encoder they trained with (a checkpoint's, a best policy's `critic_encoder`).
 
     `env_id` is the id the user gave on the command line, if any: the only way a file's
     `module:Env` id is made (see `envs.env_id_from_file`)."""
@@ -98,12 +105,15 @@ def load_agent(
         if not isinstance(state, dict):
             raise StateError("it holds no agent")
         source = dict(state)
-        if cfg.policy_checkpoints and ckpt.header_format(Path(path)) == ckpt.FORMAT:
-            source |= {name: state.get(f"kept_{name}") for name in agent.policy_modules()}
+        if cfg.policy_checkpoints:  # the kept policy, then the online networks beside it
+            prefix = "kept_" if ckpt.header_format(Path(path)) == ckpt.FORMAT else ""
+            kept = tuple(agent.policy_modules())
+            agent.load_state_dict({k: state.get(prefix + k) for k in kept}, kept)
+            agent.keep_policy()
+            if not prefix and CRITIC_ENCODER in state:  # older policy files have only one
+                source["fixed_encoder"] = state[CRITIC_ENCODER]
         names = policy_networks(cfg)
         agent.load_state_dict({k: source.get(k) for k in names}, names)
-        if cfg.policy_checkpoints:
-            agent.keep_policy()
     except StateError as e:
         raise UsageError(f"{path}: {e}") from None
     return cfg, agent, loaded
@@ -209,14 +219,15 @@ def export_policy(
     the fixed encoder's z_s layers (`zs.{i}.weight`, `zs.{i}.bias`) and the spec's `sale`."""
     tensors: dict[str, torch.Tensor] = {}
     eps = None
-    for i, layer in enumerate(policy_layers(agent.actor)):
+    policy = agent.eval_modules()  # with policy checkpoints, the kept policy
+    for i, layer in enumerate(policy_layers(policy["actor"])):
         tensors[f"{i}.weight"] = layer.weight.T  # [out, in]
         tensors[f"{i}.bias"] = layer.bias
         if layer.norm is not None:
             *values, eps = layer.norm
             tensors |= {f"{i}.{name}": v for name, v in zip(NORM, values, strict=True)}
     if cfg.sale:
-        for i, layer in enumerate(encoder_layers(agent.fixed_encoder)):
+        for i, layer in enumerate(encoder_layers(policy["fixed_encoder"])):
             tensors |= {f"zs.{i}.weight": layer.weight.T, f"zs.{i}.bias": layer.bias}
     net = cfg.network
     spec = {
@@ -236,7 +247,7 @@ def export_policy(
             "hidden": cfg.sale_hidden,
             "activation": cfg.sale_activation,
             "leaky_relu_slope": (
-                agent.fixed_encoder.zs_net.spec.leaky_relu_slope
+                policy["fixed_encoder"].zs_net.spec.leaky_relu_slope
                 if cfg.sale_activation == "leaky_relu"
                 else 0.0
             ),

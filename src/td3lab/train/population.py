@@ -19,7 +19,7 @@ import contextlib
 from dataclasses import replace
 from pathlib import Path
 
-from td3lab.algo.population import PopulationAgent, can_share
+from td3lab.algo.population import POLICY_CHECKPOINTS_ALONE, PopulationAgent, can_share
 from td3lab.config import Config, from_dict
 from td3lab.errors import UsageError
 from td3lab.runfolder import layout
@@ -60,6 +60,11 @@ class Population(Loop):
         configs = [from_dict(layout.read_config(run)) for run in runs]
         for run, cfg in zip(runs, configs, strict=True):  # before any environment is made
             env_id_from_file(cfg.env_id, run / layout.CONFIG, env_id)
+        if any(c.policy_checkpoints for c in configs):
+            raise UsageError(
+                f"these runs cannot train as one population: {POLICY_CHECKPOINTS_ALONE}; "
+                "resume them one by one"
+            )
         # Extended, every member trains to the new total (a kill between two members'
         # config.json writes may have left some of them at it already).
         shared = [
