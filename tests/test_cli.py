@@ -106,9 +106,24 @@ def test_existing_run_folder_is_kept_without_force(tmp_path, small_args):
     r = run_cli(*args)
     assert r.returncode == 2 and "--force" in r.stderr
     assert (out / "precious.txt").read_text() == "keep me"
+    # --force replaces a run folder only: not this one, nor one that holds the working folder
+    r = run_cli(*args, "--force")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "is none (no config.json)" in r.stderr
+    assert (out / "precious.txt").read_text() == "keep me"
+    (out / "precious.txt").unlink()
+    assert run_cli(*args).returncode == 0
+    inside = out / "inside"
+    inside.mkdir()
+    at_parent = [".." if a == str(out) else a for a in args]
+    r = run_cli(*at_parent, "--force", cwd=inside)
+    assert r.returncode == 2 and "holds the working folder" in r.stderr, r.stderr
+    assert (out / "episodes.csv").exists() and inside.is_dir()
+    inside.rmdir()
+    (out / "note.txt").write_text("a run's folder")
     r = run_cli(*args, "--force")
     assert r.returncode == 0, r.stderr
-    assert not (out / "precious.txt").exists()
+    assert not (out / "note.txt").exists()
     assert (out / "episodes.csv").exists()
 
 

@@ -81,7 +81,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "only in per-agent fields (seed, learning rates, tau, gamma, noise) carry on as one "
         "population, trained as one batched computation (what td3lab compare starts)",
     )
-    p.add_argument("--force", action="store_true", help="replace an existing run folder")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing run folder (one with a config.json; nothing else)",
+    )
     p.add_argument("--threads", type=int, help="PyTorch intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -150,11 +154,13 @@ def _new(args: argparse.Namespace) -> Any:
     )
     out = args.out or Path("runs") / f"{cfg.algo}-{cfg.env_id}-s{cfg.seed}"
     check_output_folder(out, force=args.force)
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise UsageError(
-            f"run folder {out} already exists; use --resume {out} to carry on "
-            "or --force to replace it"
-        )
+    if out.is_dir() and any(out.iterdir()):
+        if not args.force:
+            raise UsageError(
+                f"run folder {out} already exists; use --resume {out} to carry on "
+                "or --force to replace it"
+            )
+        _check_replaceable(out)
     # Everything that can be refused (the environment too) is checked before the folder exists.
     trainer = Trainer(cfg, out, progress=not args.no_progress)
     for warning in warnings_for(cfg):
@@ -167,6 +173,21 @@ def _new(args: argparse.Namespace) -> Any:
         file=sys.stderr,
     )
     return trainer
+
+
+def _check_replaceable(out: Path) -> None:
+    """--force deletes `out`: only a run folder, and never the working folder or one
+    around it."""
+    from td3lab.runfolder import layout
+
+    if not layout.is_run_folder(out):
+        raise UsageError(
+            f"--force replaces a run folder, and {out} is none (no {layout.CONFIG}): "
+            "name a new or empty folder with --out"
+        )
+    here, target = Path.cwd().resolve(), out.resolve()
+    if here == target or target in here.parents:
+        raise UsageError(f"--force would delete {out}, which holds the working folder {here}")
 
 
 def _resumed_runs(args: argparse.Namespace) -> list[Path]:
