@@ -565,6 +565,24 @@ def test_single_run_folder(synthetic: Path, tmp_path: Path) -> None:
     assert "(1 seed, no CI)" in md
 
 
+def test_out_replaces_only_an_earlier_reports_folder(
+    synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A report replaces its --out folder whole: a folder of the user's pictures, which
+    holds no report.md, is refused in one line and kept; an earlier report is replaced."""
+    pictures = tmp_path / "pictures"
+    pictures.mkdir()
+    (pictures / "holiday.png").write_bytes(b"not a figure of ours")
+    assert main(["report", str(synthetic), "--out", str(pictures), "--bootstrap", "10"]) == 2
+    err = capsys.readouterr().err
+    assert "holds holiday.png but no report.md" in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in pictures.iterdir()) == ["holiday.png"]
+    out = tmp_path / "r"
+    for _ in range(2):
+        assert main(["report", str(synthetic), "--out", str(out), "--bootstrap", "10"]) == 0
+    assert (out / "report.md").is_file()
+
+
 def test_run_in_progress(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     done = tmp_path / "runs" / "td3__seed0"
     write_run(done, "td3", 0, np.linspace(-100, 0, 40), np.zeros(4))

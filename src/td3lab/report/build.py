@@ -121,3 +121,9 @@ def _check_out(out: Path) -> None:
                 f"--out {out} holds {foreign[0]}, which no report writes; a report replaces "
                 "its folder whole: name a new folder or an earlier report's"
             )
+        written = [p for p in out.iterdir() if not p.name.startswith(".")]
+        if written and not (out / MARKDOWN).is_file():  # pictures, say, but not a report's
+            raise UsageError(
+                f"--out {out} holds {sorted(p.name for p in written)[0]} but no {MARKDOWN}: "
+                "it is no earlier report's folder, and a report replaces its folder whole"
+            )
