@@ -285,3 +285,33 @@ def test_an_out_path_that_cannot_be_a_folder_is_refused_before_training(
     assert len(lines) == 1 and fragment in lines[0] and "training" not in lines[0], r.stderr
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
     assert (tmp_path / "folder" / "keep.txt").read_text() == "keep me"
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["eval", "RUN", "--seed", "-1"], "--seed must be 0 or more"),
+        (["eval", "RUN", "--episodes", "1000000000000"], "--episodes must be from 1 to"),
+        (["record", "RUN", "--out", "OUT/v.gif", "--seed", "-1"], "--seed must be 0 or more"),
+        (["record", "RUN", "--out", "OUT/a_file/v.gif"], "a_file is a file"),
+        (["record", "RUN", "--out", "OUT/side.gif"], "its returns' file"),
+        (["export", "RUN", "--out", "OUT/a_file/p.safetensors"], "a_file is a file"),
+        (["export", "RUN", "--out", "OUT/side.safetensors"], "its spec's path"),
+    ],
+)
+def test_eval_record_and_export_refuse_what_they_cannot_do_in_one_line(
+    tiny_run, tmp_path, argv, fragment
+):
+    """A negative seed, an absurd episode count, an --out under a file, or a second file
+    (the video's returns, the policy's spec) whose name is taken by a folder: one line,
+    exit 2, and nothing written."""
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "side.gif.json").mkdir()
+    (tmp_path / "side.json").mkdir()
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    argv = [a.replace("RUN", str(tiny_run)).replace("OUT", str(tmp_path)) for a in argv]
+    r = run_cli(*argv)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], r.stderr
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before

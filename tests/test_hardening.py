@@ -611,3 +611,37 @@ def test_a_diverging_run_stops_with_exit_3_and_writes_nothing_non_finite(tmp_pat
     for which in ("best", "last"):
         r = run_cli("eval", str(run), "--checkpoint", which, "--episodes", "2")
         assert r.returncode == 0, r.stderr
+
+
+def test_a_policy_whose_actions_are_not_finite_is_refused_in_one_line(tmp_path, capsys):
+    """Huge but finite weights (a damaged or crafted file passes the finiteness check) give
+    NaN actions, on which Box2D asserts: eval and record refuse the file in one line and
+    write no video."""
+    from td3lab.algo.agent import TD3Agent
+    from td3lab.cli import main
+    from td3lab.config import resolve
+    from td3lab.train.policies import save_policy
+
+    cfg = resolve(algo="td3", env_id="Pendulum-v1", sets=["network.hidden=[8]", "compile=false"])
+    agent = TD3Agent(cfg, 3, 1, torch.device("cpu"))
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.fill_(3e38)
+            p.view(-1)[::2] *= -1
+        agent.actor.net.weights[0].zero_()  # the hidden layer is 3e38 or 0 wherever one is
+        agent.actor.net.biases[0].fill_(3e38)  # the output's terms then ±inf: inf - inf, NaN
+    path = tmp_path / "best.safetensors"
+    save_policy(path, agent, cfg, {"step": 1, "return_mean": 0.0})
+    video = tmp_path / "v.gif"
+    r = run_cli("eval", str(path), "--episodes", "1", fresh=True)  # no stray warning either
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "non-finite action" in r.stderr
+    for argv in (
+        ["eval", str(path), "--episodes", "1", "--json"],
+        ["record", str(path), "--out", str(video), "--max-frames", "2"],
+    ):
+        assert main(argv) == 2
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and "non-finite action" in err, err
+        assert out == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.safetensors"]

@@ -6,7 +6,10 @@ from __future__ import annotations
 import argparse
 
 from td3lab.cli import add_policy_arguments
-from td3lab.errors import UsageError
+from td3lab.errors import StateError, UsageError
+
+# More episodes than anyone waits for; the episodes' seeds are made up front.
+MAX_EPISODES = 1_000_000
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,16 +24,24 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    import numpy as np
+
     from td3lab.train.envs import CLI_EVAL_STREAM, episode_seed, reward_threshold
     from td3lab.train.evaluation import evaluate, is_solved
     from td3lab.train.policies import load_agent, policy_file
 
-    if args.episodes < 1:
-        raise UsageError("--episodes must be at least 1")
+    if not 1 <= args.episodes <= MAX_EPISODES:
+        raise UsageError(f"--episodes must be from 1 to {MAX_EPISODES:,}")
+    if args.seed < 0:
+        raise UsageError("--seed must be 0 or more")
     path = policy_file(args.run, args.checkpoint)
     cfg, agent, _ = load_agent(path, env_id=args.env_id)
     seeds = [episode_seed(args.seed, CLI_EVAL_STREAM, i) for i in range(args.episodes)]
-    result = evaluate(agent, cfg.env_id, seeds, cfg.gamma)
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):  # a non-finite action is refused
+            result = evaluate(agent, cfg.env_id, seeds, cfg.gamma)
+    except StateError as e:
+        raise UsageError(f"{path}: {e}") from None
     threshold = reward_threshold(cfg.env_id)
     r = result.returns
     solved = is_solved(r, threshold)

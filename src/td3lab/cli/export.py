@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from td3lab.runfolder.paths import refuse_run_files
+    from td3lab.runfolder.paths import check_output_folder, refuse_run_files
     from td3lab.train.envs import make_env
     from td3lab.train.policies import export_policy, load_agent, policy_file
 
@@ -26,7 +26,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--out must end in .safetensors")
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; name a .safetensors file")
-    refuse_run_files([args.out, args.out.with_suffix(".json")])
+    spec = args.out.with_suffix(".json")
+    if spec.is_dir():  # else the tensors would be written and their spec not
+        raise UsageError(f"--out {args.out}: its spec's path {spec} is a folder")
+    refuse_run_files([args.out, spec])
+    check_output_folder(args.out.parent)
     cfg, agent, _ = load_agent(policy_file(args.run, args.checkpoint), env_id=args.env_id)
     env = make_env(cfg.env_id)
     low, high = env.action_space.low.tolist(), env.action_space.high.tolist()

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from td3lab.cli import add_policy_arguments
-from td3lab.errors import UsageError
+from td3lab.errors import StateError, UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from td3lab.runfolder.paths import refuse_run_files
+    import numpy as np
+
+    from td3lab.runfolder.paths import check_output_folder, refuse_run_files
     from td3lab.train.policies import load_agent, policy_file
     from td3lab.train.record import record_video
 
@@ -29,15 +31,23 @@ def run(args: argparse.Namespace) -> int:
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; name a .mp4 or .gif file")
     refuse_run_files([args.out, args.out.with_name(args.out.name + ".json")])
-    cfg, agent, _ = load_agent(policy_file(args.run, args.checkpoint), env_id=args.env_id)
-    result = record_video(
-        agent,
-        cfg.env_id,
-        args.out,
-        episodes=args.episodes,
-        seed=args.seed,
-        max_frames=args.max_frames,
-    )
+    check_output_folder(args.out.parent)
+    if args.seed < 0:
+        raise UsageError("--seed must be 0 or more")
+    path = policy_file(args.run, args.checkpoint)
+    cfg, agent, _ = load_agent(path, env_id=args.env_id)
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):  # a non-finite action is refused
+            result = record_video(
+                agent,
+                cfg.env_id,
+                args.out,
+                episodes=args.episodes,
+                seed=args.seed,
+                max_frames=args.max_frames,
+            )
+    except StateError as e:
+        raise UsageError(f"{path}: {e}") from None
     returns = ", ".join(f"{x:.1f}" for x in result.returns)
     print(f"wrote {result.path} ({result.frames} frames); episode returns: {returns}")
     return 0

@@ -10,6 +10,8 @@ import torch
 
 from td3lab.algo.agent import TD3Agent
 from td3lab.algo.population import PopulationAgent
+from td3lab.errors import StateError
+from td3lab.train.divergence import check_action
 from td3lab.train.envs import ActionScaler, episode_env
 
 
@@ -36,10 +38,14 @@ class EvalResult:
         }
 
 
-def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> EvalResult:
+def evaluate(
+    agent: TD3Agent, env_id: str, seeds: list[int], gamma: float, step: int | None = None
+) -> EvalResult:
     """One deterministic episode per seed, with no exploration noise, each in a fresh
     environment (see `envs.episode_env`), by the agent's evaluated policy (`eval_policy`:
-    the kept policy with policy checkpoints); the critics are the current ones."""
+    the kept policy with policy checkpoints); the critics are the current ones. A
+    non-finite action is never taken: in training (at `step`) the run has diverged, else
+    (a policy file's weights) it is refused (`check_policy_action`)."""
     returns, lengths, q1s, qmins, discounted, cut = [], [], [], [], [], []
     for seed in seeds:
         env, obs = episode_env(env_id, seed)
@@ -48,6 +54,10 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         first = True
         while True:
             action = agent.eval_policy(obs)
+            if step is not None:
+                check_action(action, step)
+            else:
+                check_policy_action(action)
             if first and not agent.has_critics:
                 q1s.append(float("nan"))
                 qmins.append(float("nan"))
@@ -79,6 +89,13 @@ def evaluate(agent: TD3Agent, env_id: str, seeds: list[int], gamma: float) -> Ev
         np.array(discounted),
         np.array(cut, dtype=bool),
     )
+
+
+def check_policy_action(action: np.ndarray) -> None:
+    """A loaded policy's action is finite: huge but finite weights (a damaged or crafted
+    file) can make NaN actions, on which Box2D asserts."""
+    if not np.isfinite(action).all():
+        raise StateError("its policy gives a non-finite action: its weights are no working policy")
 
 
 def evaluate_population(

@@ -220,7 +220,9 @@ class Member:
 
     def evaluate(self) -> EvalResult:
         """This run's evaluation by its own agent (a population evaluates its K at once)."""
-        return evaluate(self.agent, self.cfg.env_id, self.eval_seeds(), self.cfg.gamma)
+        return evaluate(
+            self.agent, self.cfg.env_id, self.eval_seeds(), self.cfg.gamma, step=self.step
+        )
 
     def record_eval(self, result: EvalResult) -> None:
         """The evaluation's row, the best policy when it is the best so far, run.json."""

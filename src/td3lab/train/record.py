@@ -18,6 +18,7 @@ from td3lab.algo.agent import TD3Agent
 from td3lab.errors import UsageError
 from td3lab.runfolder.files import fsync_path
 from td3lab.train.envs import RECORD_STREAM, ActionScaler, episode_seed, make_env
+from td3lab.train.evaluation import check_policy_action
 from td3lab.train.video import GifSink, Mp4Sink, Sink
 
 FORMATS = (".mp4", ".gif")
@@ -95,6 +96,9 @@ def _check_request(out: Path, episodes: int, fps: int | None, max_frames: int | 
         )
     if out.is_dir():
         raise UsageError(f"cannot record to '{out}': it is a folder")
+    sidecar = out.with_name(out.name + ".json")
+    if sidecar.is_dir():  # else the video would be written and its returns not
+        raise UsageError(f"cannot record to '{out}': its returns' file {sidecar} is a folder")
     if episodes < 1:
         raise UsageError(f"episodes must be at least 1 (got {episodes})")
     if fps is not None and fps <= 0:
@@ -172,6 +176,7 @@ def _film_episode(
     sink.add(env.render(), f"{label}   step 0   return 0.0")
     while True:
         action = agent.eval_policy(obs)
+        check_policy_action(action)
         obs, reward, terminated, truncated, _ = env.step(scale(action))
         total += float(reward)
         t += 1
