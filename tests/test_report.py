@@ -583,6 +583,61 @@ def test_out_replaces_only_an_earlier_reports_folder(
     assert (out / "report.md").is_file()
 
 
+def _damage_config(run: Path, key: str, value: object) -> None:
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, key: value}))
+
+
+def _damage_cell(run: Path, name: str, column: str, value: str) -> None:
+    lines = (run / name).read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[3].split(",")
+    cells[header.index(column)] = value
+    lines[3] = ",".join(cells)
+    (run / name).write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize(
+    "damage, says",
+    [
+        (lambda r: _damage_config(r, "total_steps", float("inf")), "'total_steps' is not a whole"),
+        (lambda r: _damage_config(r, "n_critics", "x"), "'n_critics' is not a whole"),
+        (lambda r: _damage_config(r, "n_critics", 0), "'n_critics' is not a whole"),
+        (lambda r: _damage_cell(r, "evals.csv", "step", "nan"), "step nan is no step"),
+        (lambda r: _damage_cell(r, "evals.csv", "step", "1e400"), "step inf is no step"),
+        (lambda r: _damage_cell(r, "train.csv", "step", "-5"), "step -5 is no step"),
+        (lambda r: _damage_cell(r, "evals.csv", "return_mean", "1.7e308"), "which no run writes"),
+    ],
+)
+def test_a_damaged_run_folder_is_refused_in_one_line(
+    synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture, damage, says
+) -> None:
+    damage(synthetic / "td3-3c__seed0")
+    out = tmp_path / "r"
+    assert main(["report", str(synthetic), "--out", str(out), "--bootstrap", "10"]) == 2
+    err = capsys.readouterr().err
+    assert says in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "option, says",
+    [
+        (["--threshold", "nan"], "expected a finite number"),
+        (["--threshold", "inf"], "expected a finite number"),
+        (["--bootstrap", "100000000000"], "must be at most 1,000,000"),
+    ],
+)
+def test_impossible_report_options_are_refused(
+    synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture, option, says
+) -> None:
+    out = tmp_path / "r"
+    assert main(["report", str(synthetic), "--out", str(out), *option]) == 2
+    err = capsys.readouterr().err
+    assert says in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
 def test_run_in_progress(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     done = tmp_path / "runs" / "td3__seed0"
     write_run(done, "td3", 0, np.linspace(-100, 0, 40), np.zeros(4))

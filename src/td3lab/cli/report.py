@@ -6,6 +6,7 @@ Only the command-line wiring: `td3lab --help` imports neither numpy nor matplotl
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 
@@ -19,13 +20,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# Replicates of a bootstrap: far more than any interval needs, and each costs memory.
+MAX_BOOTSTRAP = 1_000_000
+
+
+def _bootstrap(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_BOOTSTRAP:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_BOOTSTRAP:,}, got {value:,}")
+    return value
+
+
 def _threshold(text: str) -> float | str:
     if text.lower() == "none":
         return "none"
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number or 'none', got '{text}'") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number or 'none', got '{text}'")
+    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,7 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--bootstrap",
-        type=_positive_int,
+        type=_bootstrap,
         default=2000,
         metavar="N",
         help="bootstrap replicates of every confidence interval (default 2000)",

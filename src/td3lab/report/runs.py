@@ -178,7 +178,32 @@ def _read_table(path: Path, header: list[str]) -> dict[str, np.ndarray]:
                 raise UsageError(
                     f"{path}: line {line}: column '{key}' holds {cell[:40]!r}, not a number"
                 ) from None
-    return {k: np.asarray(v, dtype=float) for k, v in columns.items()}
+    table = {k: np.asarray(v, dtype=float) for k, v in columns.items()}
+    _check_values(path, table)
+    return table
+
+
+# No run writes a value this large (float32 ends at 3.4e38); a larger finite one is a
+# damaged or crafted file, on which the figures' axes overflow.
+MAX_VALUE = 1e100
+MAX_STEP = 10**15
+
+
+def _check_values(path: Path, table: dict[str, np.ndarray]) -> None:
+    """Steps are whole numbers from 0 to MAX_STEP, and no finite value exceeds MAX_VALUE
+    (NaN and infinities are a divergence's, which the report shows as one)."""
+    step = table["step"]
+    bad = ~(np.isfinite(step) & (step >= 0) & (step <= MAX_STEP) & (step == np.round(step)))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise UsageError(f"{path}: line {i + 2}: step {step[i]:g} is no step of a run")
+    for key, values in table.items():
+        huge = np.isfinite(values) & (np.abs(values) > MAX_VALUE)
+        if huge.any():
+            i = int(np.flatnonzero(huge)[0])
+            raise UsageError(
+                f"{path}: line {i + 2}: column '{key}' holds {values[i]:g}, which no run writes"
+            )
 
 
 def _check_header(path: Path, got: list[str | None], want: list[str]) -> None:
@@ -198,6 +223,10 @@ def load_run(path: Path) -> Run:
             raise UsageError(
                 f"{path / layout.CONFIG}: field '{key}' missing or not a {kind.__name__}"
             )
+    for key in ("n_critics", "total_steps"):  # where present: counts the report uses
+        value = config.get(key)
+        if key in config and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+            raise UsageError(f"{path / layout.CONFIG}: field '{key}' is not a whole number ≥ 1")
     # run.json only adds status and timing, so a broken one costs those, not the report.
     status = layout.read_status(path)
     warnings = [f"{path.name}: {status.problem}; treated as unfinished"] if status.problem else []
