@@ -407,6 +407,22 @@ def test_second_compare_on_the_same_folder_is_refused(fake: Path, tmp_path: Path
     assert calls(fake) == []
 
 
+def test_a_planted_lock_link_is_refused_and_its_target_kept(
+    fake: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "cmp"
+    layout.sweep_logs(out).mkdir(parents=True)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    (layout.sweep_logs(out) / layout.SWEEP_LOCK).symlink_to(victim)
+    assert run_compare(out) == 2
+    err = capsys.readouterr().err
+    (line,) = [x for x in err.splitlines() if "error" in x]
+    assert "is a symbolic link; a lock file is never one" in line, err
+    assert victim.read_text() == "keep me"
+    assert calls(fake) == []
+
+
 def test_value_lists_and_seed_ranges() -> None:
     assert compare.split_values("[64,64],[128, 128]") == ["[64,64]", "[128, 128]"]
     assert compare.split_values('"a,b",c') == ['"a,b"', "c"]

@@ -7,9 +7,11 @@ No torch here: compare and its progress lines import this module, and must start
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import math
+import os
 import re
 import shlex
 import time
@@ -259,8 +261,16 @@ def read_progress(run: Path) -> dict[str, Any]:
     }
 
 
-def _exclusive(path: Path, mode: str, busy: str) -> IO[str]:
-    handle = open(path, mode)  # noqa: SIM115 - kept open: the lock lives as long as the file
+def _exclusive(path: Path, busy: str) -> IO[str]:
+    """The lock file `path`, made if missing, opened without truncating it nor following
+    a link (a planted link must not empty its target), and locked exclusively."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW, 0o644)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise UsageError(f"{path} is a symbolic link; a lock file is never one") from None
+        raise
+    handle = os.fdopen(fd, "a")  # kept open: the lock lives as long as the file
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -272,7 +282,7 @@ def _exclusive(path: Path, mode: str, busy: str) -> IO[str]:
 def lock_run(run: Path) -> IO[str]:
     """An exclusive lock on a run folder, held while it trains: a second trainer would
     interleave rows and checkpoints."""
-    return _exclusive(Path(run) / LOCK, "a", f"{run} is being trained by another process")
+    return _exclusive(Path(run) / LOCK, f"{run} is being trained by another process")
 
 
 def sweep_logs(out: Path) -> Path:
@@ -310,6 +320,4 @@ def record_command(out: Path, argv: list[str]) -> None:
 def lock_sweep(out: Path) -> IO[str]:
     """An exclusive lock on compare's --out: two compares resuming the same run would both
     write it. The logs folder must exist."""
-    return _exclusive(
-        sweep_logs(out) / SWEEP_LOCK, "w", f"another td3lab compare is running on {out}"
-    )
+    return _exclusive(sweep_logs(out) / SWEEP_LOCK, f"another td3lab compare is running on {out}")
