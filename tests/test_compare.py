@@ -427,6 +427,9 @@ def test_value_lists_and_seed_ranges() -> None:
     assert compare.split_values("[64,64],[128, 128]") == ["[64,64]", "[128, 128]"]
     assert compare.split_values('"a,b",c') == ['"a,b"', "c"]
     assert compare.parse_seeds("0-2,5") == [0, 1, 2, 5]
+    for huge in ("0-100000000000", ",".join(map(str, range(10_001)))):
+        with pytest.raises(UsageError, match="names more than 10,000 seeds"):
+            compare.parse_seeds(huge)
     assert compare.folder_name("td3", [("network.hidden", "[64,64]")], 3) == (
         "td3__network.hidden=64-64__seed3"
     )

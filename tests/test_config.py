@@ -102,11 +102,21 @@ def test_parse_set_string_and_nested():
         ["network.nope=1"],
         ["batch_size=1.5"],
         ["network.batch_norm=1"],
+        ["network.leaky_relu_slope=1e308"],
+        ["network.leaky_relu_slope=-0.1"],
+        ["network.hidden=" + "[" * 5000 + "]" * 5000],
     ],
 )
 def test_impossible_values_are_refused(sets):
     with pytest.raises(UsageError):
         resolve(algo="td3", sets=sets)
+
+
+def test_a_config_file_nested_too_deep_is_one_line(tmp_path):
+    path = tmp_path / "deep.toml"
+    path.write_text("x = " + "[" * 50_000 + "]" * 50_000 + "\n")
+    with pytest.raises(UsageError, match="nests its values too deep"):
+        resolve(algo="td3", config_file=path)
 
 
 def test_unknown_preset():

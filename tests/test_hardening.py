@@ -141,6 +141,7 @@ STATE_EDITS = {
         best_eval=[float("nan"), s["loop"]["best_eval"][1]]
     ),
     "numpy rng": lambda s: s["exploration"]["rng"].update(bit_generator="MT19937"),
+    "numpy rng all zeros": lambda s: s["exploration"]["rng"].update(state={"state": 0, "inc": 0}),
     "learning rate": lambda s: s["agent"]["actor_optimizer"]["param_groups"][0].update(lr=5.0),
     "statistics counts": lambda s: s["agent"]["stats"].update(
         n_critic=s["agent"]["stats"]["n_critic"] + 1

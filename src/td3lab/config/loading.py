@@ -53,6 +53,8 @@ def load_toml(path: Path) -> dict[str, Any]:
         raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise UsageError(f"config file {path} is not valid TOML: {e}") from None
+    except RecursionError:
+        raise UsageError(f"config file {path} nests its values too deep") from None
 
 
 def _coerce(value: Any, tp: Any, name: str) -> Any:
@@ -125,6 +127,8 @@ def parse_set(item: str) -> dict[str, Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise UsageError(f"--set {key}: its value nests too deep") from None
     for part in reversed(key.split(".")):
         value = {part: value}
     return value

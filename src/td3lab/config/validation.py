@@ -178,7 +178,7 @@ def _network_rules(cfg: Config) -> list[Rule]:
             cfg.network.activation in ACTIVATIONS,
             f"network.activation must be one of {ACTIVATIONS}",
         ),
-        (cfg.network.leaky_relu_slope >= 0, "network.leaky_relu_slope must be >= 0"),
+        (0 <= cfg.network.leaky_relu_slope <= 1, "network.leaky_relu_slope must be from 0 to 1"),
         (
             cfg.network.critic_activation in ("", *ACTIVATIONS),
             f"network.critic_activation must be empty or one of {ACTIVATIONS}",

@@ -97,6 +97,10 @@ def parse_grid(items: Sequence[str], sets: Sequence[str]) -> list[tuple[str, lis
     return grid
 
 
+# Far more runs than one comparison trains; a range past it is a typo.
+MAX_SEEDS = 10_000
+
+
 def parse_seeds(text: str) -> list[int]:
     """`0,1,2` or `0-4` (inclusive) or a mix; seeds are non-negative and distinct."""
     seeds: list[int] = []
@@ -105,6 +109,8 @@ def parse_seeds(text: str) -> list[int]:
         try:
             if "-" in part[1:]:
                 lo, hi = part.split("-", 1)
+                if int(hi) - int(lo) >= MAX_SEEDS:  # before a list that size is made
+                    raise UsageError(f"--seeds names more than {MAX_SEEDS:,} seeds: '{text}'")
                 seeds += range(int(lo), int(hi) + 1)
             else:
                 seeds.append(int(part))
@@ -112,6 +118,8 @@ def parse_seeds(text: str) -> list[int]:
             raise UsageError(f"--seeds expects numbers like 0,1,2 or 0-4, got '{text}'") from None
     if not seeds or any(s < 0 for s in seeds):
         raise UsageError(f"--seeds expects non-negative seeds, got '{text}'")
+    if len(seeds) > MAX_SEEDS:
+        raise UsageError(f"--seeds names more than {MAX_SEEDS:,} seeds: '{text}'")
     if len(set(seeds)) != len(seeds):
         raise UsageError(f"--seeds repeats a seed: '{text}'")
     return seeds

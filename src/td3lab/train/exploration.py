@@ -70,6 +70,13 @@ class Exploration:
             type(self.rng.bit_generator)().state = rng
         except (TypeError, ValueError, KeyError, OverflowError) as e:
             raise StateError(f"the exploration generator's state is damaged ({e})") from None
+        # PCG64's increment is odd in every state it reaches; with an even one (all zeros,
+        # say) it draws one value for ever: noise that silently stops exploring.
+        inc = rng["state"].get("inc") if isinstance(rng.get("state"), dict) else None
+        need(
+            not isinstance(inc, int) or inc % 2 == 1,
+            "the exploration generator's state is damaged (an even PCG64 increment)",
+        )
 
     def load_state_dict(self, state: dict[str, Any], check: bool = True) -> None:
         if check:

@@ -163,7 +163,7 @@ def _exported_config(path: Path, spec_path: Path) -> Config:
     networks."""
     try:
         spec = json.loads(spec_path.read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         raise UsageError(f"{path} is an exported policy without its spec {spec_path}") from None
     if not isinstance(spec, dict) or spec.get("format") != ckpt.EXPORT_FORMAT:
         raise UsageError(f"{spec_path} is not the spec of an exported td3lab policy")
