@@ -3,6 +3,7 @@ constraints.txt, and the build backend that installs td3lab itself is pinned too
 
 import re
 import sys
+import sysconfig
 import tomllib
 from importlib import metadata
 from pathlib import Path
@@ -34,7 +35,9 @@ def test_every_installed_distribution_is_pinned():
         pytest.skip("not the .venv that `make install` creates")
     pins = _constraints()
     off = []
-    for dist in metadata.distributions():
+    # site-packages itself: setuptools, once imported, puts its vendored copies on sys.path
+    site = {sysconfig.get_paths()[k] for k in ("purelib", "platlib")}
+    for dist in metadata.distributions(path=sorted(site)):
         name = _name(dist.metadata["Name"])
         if name in NOT_INSTALLED_BY_US:
             continue
