@@ -321,6 +321,26 @@ def test_a_member_continues_alone(reference, tmp_path):
     assert main(["eval", str(member), "--episodes", "1"]) == 0
 
 
+def test_a_members_process_generators_are_its_own_run_alones(reference, tmp_path):
+    """A member's checkpoint keeps the process generators as a run of its seed alone
+    leaves them, not as the last member's seeding left the shared process."""
+    from td3lab.runfolder import checkpoint as ckpt
+    from td3lab.runfolder import layout
+    from td3lab.train.loop import Trainer
+
+    def rng(run):
+        state = ckpt.read_state(ckpt.read(layout.list_checkpoints(run)[-1]))["rng"]
+        return state["torch"], state["python"]
+
+    cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=1, total_steps=500, sets=TINY)
+    Trainer(cfg, tmp_path / "alone", progress=False).run()
+    (torch_alone, python_alone), (torch_member, python_member) = (
+        rng(tmp_path / "alone"), rng(reference / MEMBER_NAMES[1])
+    )  # fmt: skip
+    assert torch.equal(torch_alone, torch_member) and python_alone == python_member
+    assert not torch.equal(torch_member, rng(reference / MEMBER_NAMES[2])[0])
+
+
 def test_runs_that_cannot_share_a_population_are_refused_in_one_line(reference, capsys):
     from td3lab.cli import main
 

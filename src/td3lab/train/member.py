@@ -44,7 +44,7 @@ from td3lab.train.exploration import Exploration
 from td3lab.train.memory import check_fits
 from td3lab.train.policies import save_policy
 from td3lab.train.runinfo import resolve_device, seed_everything
-from td3lab.train.state import Counters, Episode, Parts
+from td3lab.train.state import Counters, Episode, Parts, global_rng_state
 
 
 class Member:
@@ -80,6 +80,9 @@ class Member:
         self.assessment = Assessment(cfg) if cfg.policy_checkpoints else None
         self.counters = Counters()
         self.episode = Episode(obs_dim, act_dim)
+        # The process generators as this run's own seeding left them: nothing draws from
+        # them after, and a population's members, each seeded in turn, share the process.
+        self.rng = global_rng_state()
         self.resumed_from: int | None = None
         self.extended_from: int | None = None  # the total_steps a resume extends the run from
         self.resumed_obs: np.ndarray | None = None  # where the replayed episode must arrive
@@ -301,7 +304,8 @@ class Member:
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue as if never stopped, part by part."""
         wall = self.wall_time()
-        return self._parts().state_dict(wall, {name: log.rows for name, log in self.logs.items()})
+        rows = {name: log.rows for name, log in self.logs.items()}
+        return self._parts().state_dict(wall, rows, self.rng if self.population else None)
 
     def load_state_dict(self, state: Any) -> None:
         """Every part checks its own state, against what the loop's schedule says its
@@ -311,6 +315,7 @@ class Member:
         parts = self._parts()
         parts.check_state_dict(state, self.cfg, (space.low, space.high), episode_start)
         self.resumed_obs = parts.load_state_dict(state)
+        self.rng = state["rng"]
 
     def save_checkpoint(self, prune: bool = True) -> Path:
         """Everything needed to continue as if never stopped, in one atomic file. A

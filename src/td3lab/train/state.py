@@ -265,8 +265,12 @@ class Parts:
     exploration: Exploration
     assessment: Assessment | None = None  # TD7's, with policy checkpoints
 
-    def state_dict(self, wall_time: float, csv_rows: dict[str, int]) -> dict[str, Any]:
-        """Everything needed to continue as if never stopped, part by part."""
+    def state_dict(
+        self, wall_time: float, csv_rows: dict[str, int], rng: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """Everything needed to continue as if never stopped, part by part. `rng`: the
+        process generators' state as this run left them, where the process is not its own
+        (a population's members share it); else the process's now."""
         extra = {} if self.assessment is None else {"assessment": self.assessment.state_dict()}
         return {
             "loop": {
@@ -278,7 +282,7 @@ class Parts:
             "agent": self.agent.state_dict(),
             "buffer": self.buffer.state_dict(),
             "exploration": self.exploration.state_dict(),
-            "rng": global_rng_state(),
+            "rng": global_rng_state() if rng is None else rng,
             **extra,
         }
 
