@@ -561,6 +561,20 @@ def test_max_population_splits_evenly_and_off_trains_each_run_alone(
     assert sweep_jobs.population_pays(cuda)
 
 
+@pytest.mark.parametrize("extra", [[], ["--dry-run"], ["--population", "on"]])
+def test_a_run_that_does_not_fit_alone_is_refused_before_anything_starts(
+    fake: Path, tmp_path: Path, capsys, extra
+) -> None:
+    out = tmp_path / "cmp"
+    argv = ["compare", "--algos", "td3", "--seeds", "0,1", "--env", "Pendulum-v1",
+            "--total-steps", "3000", "--out", str(out), "--set", "buffer_size=900000000",
+            *extra]  # fmt: skip
+    assert main(argv) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "td3__seed0: this config needs about" in line, line
+    assert not out.exists() and not calls(fake)
+
+
 def test_a_population_that_does_not_fit_is_refused_before_anything_starts(
     fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:

@@ -33,6 +33,7 @@ def populations(
     if cap is not None and cap < 1:
         raise UsageError("--max-population must be at least 1")
     if mode == "off" or not todo:
+        _check_alone_fits(todo, local)
         return schedule.longest_first([[p] for p in todo], todo, local)
     groups: dict[str, list[Planned]] = {}
     for p in todo:
@@ -56,7 +57,33 @@ def populations(
             jobs += [[p] for p in fresh]
             continue
         jobs += _split(fresh, _fits(cfg, len(fresh), cap, local))
+    _check_alone_fits([job[0] for job in jobs if len(job) == 1], local)
     return schedule.longest_first(jobs, todo, local)
+
+
+def _check_alone_fits(runs: list[Planned], local: bool) -> None:
+    """Refuse with one line, before anything trains, a run that alone would not fit in
+    this machine's memory (a Ray cluster's nodes check their own)."""
+    if not local or not runs:
+        return
+    import json
+
+    from td3lab.config import from_dict
+    from td3lab.train.memory import check_fits
+    from td3lab.train.runinfo import resolve_device
+
+    seen = set()
+    for p in runs:
+        key = json.dumps({**p.config, "seed": 0}, sort_keys=True, default=str)  # any seed
+        if key in seen:
+            continue
+        seen.add(key)
+        cfg = from_dict(p.config)
+        obs_dim, act_dim = schedule.env_dims(cfg.env_id)
+        try:
+            check_fits(cfg, obs_dim, act_dim, resolve_device(cfg.device))
+        except UsageError as e:
+            raise UsageError(f"{p.folder.name}: {e}") from None
 
 
 def _split(fresh: list[Planned], limit: int) -> list[list[Planned]]:
