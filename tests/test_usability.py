@@ -63,6 +63,24 @@ def test_a_tiny_comparison_warns_and_its_report_says_what_it_rests_on(tmp_path):
     assert "td3: a run has 1 evaluation(s); its evaluation curves are points" in md
     assert "(2 seeds, too few for a CI)" in md
     assert "1.00 [1.00, 1.00]" not in md and "0.00 [0.00, 0.00]" not in md
+    assert "(eval_every against total_steps)" in md
+
+    # Two evaluations are as few: no stability word from them either; and a run that is
+    # still training has few evaluations so far, not by its schedule.
+    two = tmp_path / "two"
+    for seed in (0, 1):
+        run = two / f"td3__seed{seed}"
+        write_run(run, "td3", seed, np.full(40, 50.0), np.array([10.0, 90.0]))
+        evals = run / "evals.csv"  # both in the last 20% (at 3,300 and 4,000 of 4,000 steps)
+        evals.write_text(
+            evals.read_text().replace("\n1000,", "\n3300,").replace("\n2000,", "\n4000,")
+        )
+    a = analyse([two])
+    assert [gm.stability for gm in a.metrics] == ["—"]
+    assert np.isnan(a.metrics[0].eval_std_late.mean)
+    write_run(two / "td3__seed2", "td3", 2, np.full(40, 50.0), np.array([10.0]), status="running")
+    (warning,) = [w for w in analyse([two]).warnings if "evaluation(s);" in w]
+    assert warning.endswith("(so far: it is unfinished)"), warning
 
 
 def test_train_warns_and_ends_with_a_summary(tmp_path):
@@ -106,8 +124,15 @@ def test_an_exported_policy_is_evaluated_like_its_source(tmp_path, preset):
         r = run_cli("eval", str(source), "--episodes", "2", "--json")
         assert r.returncode == 0, r.stderr
         results.append(json.loads(r.stdout))
-    for key in ("return_mean", "return_std", "return_min", "return_max", "length_mean"):
+    for key in ("return_mean", "return_std", "return_min", "return_max", "length_mean",
+                "discounted_return"):  # fmt: skip
         assert abs(results[0][key] - results[1][key]) < 1e-3, key
+    # The run's critics estimate Q at the first states; the exported actor has none.
+    assert results[0]["q_min_estimate"] <= results[0]["q_estimate"]  # the min over two
+    assert results[1]["q_estimate"] is None and results[1]["q_min_estimate"] is None
+    r = run_cli("eval", str(run), "--episodes", "2")
+    bias = results[0]["q_estimate"] - results[0]["discounted_return"]
+    assert f"(bias {bias:+.1f})" in r.stdout, r.stdout
     spec = policy.with_suffix(".json")
     spec.unlink()
     assert "without its spec" in one_line(run_cli("eval", str(policy)))

@@ -77,12 +77,13 @@ def group_warnings(g: Group) -> list[str]:
             f"improvement need at least {MIN_SEEDS_FOR_CI}, so they are shown as points "
             "only: read its numbers as indicative"
         )
-    fewest = min(r.evals["step"].size for r in g.runs)
-    if fewest < MIN_EVALUATIONS:
+    fewest = min(g.runs, key=lambda r: r.evals["step"].size)
+    n = fewest.evals["step"].size
+    if n < MIN_EVALUATIONS:
+        why = "eval_every against total_steps" if fewest.finished else "so far: it is unfinished"
         warnings.append(
-            f"{g.label}: a run has {fewest} evaluation(s); its evaluation curves are "
-            "points, and the late-phase std and stability word are not measured "
-            "(eval_every against total_steps)"
+            f"{g.label}: a run has {n} evaluation(s); its evaluation curves are "
+            f"points, and the late-phase std and stability word are not measured ({why})"
         )
     return warnings
 

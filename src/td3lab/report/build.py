@@ -14,6 +14,7 @@ from td3lab.report.figure_sections import Images, figures_section
 from td3lab.report.metrics import aggregates
 from td3lab.report.runs import find_runs, load_run
 from td3lab.report.summary import SUMMARY_FILES, label_root, write_summary
+from td3lab.runfolder import layout
 from td3lab.runfolder.files import atomic_folder, atomic_write_bytes, atomic_write_text
 from td3lab.runfolder.paths import check_output_folder
 
@@ -114,6 +115,11 @@ def _check_out(out: Path) -> None:
     report's: never a run folder's own file, nor a folder holding anything else (a run
     folder, the runs themselves, the user's notes), which the replacement would delete."""
     check_output_folder(out)
+    if layout.is_run_folder(out):
+        raise UsageError(
+            f"--out {out} is a run folder, and a report replaces its folder whole: name "
+            "a new folder or an earlier report's"
+        )
     if out.is_dir():
         foreign = sorted(p.name for p in out.iterdir() if not _is_report_file(p))
         if foreign:

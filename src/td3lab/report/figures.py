@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import io
 import textwrap
+import warnings
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -33,6 +35,14 @@ PANEL_TITLE_CHARS = 55
 
 def _wrap(text: str, width: int) -> str:
     return textwrap.fill(text, width, break_long_words=False, break_on_hyphens=False)
+
+
+def _tight(fig: Any) -> None:
+    """`tight_layout`, quietly where it cannot fit every label (many groups' legends): the
+    figure is drawn as it is, and the warning would be noise on the report's stderr."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Tight layout not applied")
+        fig.tight_layout()
 
 
 def _png(fig: Figure) -> bytes:
@@ -133,7 +143,7 @@ def training_figure(gm: GroupMetrics, window: int, threshold: float | None, reps
     ax.set_xlabel("training episode")
     ax.set_ylabel("return")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _tight(fig)
     return _png(fig)
 
 
@@ -245,7 +255,7 @@ def comparison_figure(
     if ax.get_legend_handles_labels()[0]:
         # Beside the axes: the curves fill the plot, and the paper's markers sit on its edge.
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0)
-    fig.tight_layout()
+    _tight(fig)
     return _png(fig), paper_drawn
 
 
@@ -304,7 +314,7 @@ def truncated_figure(
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0)
-    fig.tight_layout()
+    _tight(fig)
     return _png(fig)
 
 
@@ -359,7 +369,7 @@ def overestimation_figure(metrics: list[GroupMetrics], reps: int) -> bytes:
         ax.set_ylabel("return from s₀ (mean over seeds)", fontsize=8)
         ax.grid(alpha=0.3)
     fig.suptitle("Overestimation: critic estimate vs. discounted return earned", fontsize=11)
-    fig.tight_layout()
+    _tight(fig)
     return _png(fig)
 
 
@@ -388,5 +398,5 @@ def disagreement_figure(
     ax.set_title("Critic disagreement on training batches (mean over seeds)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    _tight(fig)
     return _png(fig)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from td3lab.config import MIN_EVALUATIONS
 from td3lab.report import stats
 from td3lab.report.runs import Group, Run
 
@@ -132,7 +133,9 @@ def run_metrics(run: Run, window: int, threshold: float | None) -> RunMetrics:
     # "The last 20% of training": evaluations after 80% of the steps reached so far.
     is_late = ev["step"] > (1.0 - LAST_FRACTION) * run.steps_done
     late = evals[is_late]
-    late_std = float(np.std(late)) if late.size >= 2 else NAN
+    # Too few evaluations in all (docs/report.md, "Warnings"), or in the late phase: none.
+    measured = late.size >= 2 and evals.size >= MIN_EVALUATIONS
+    late_std = float(np.std(late)) if measured else NAN
     truncated_late = _finite_mean(ev["truncated_fraction"][is_late])
 
     wall = _status_float(run, "wall_time")
