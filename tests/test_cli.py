@@ -239,7 +239,9 @@ def test_no_command_but_training_writes_a_run_folders_own_files(tiny_run, tmp_pa
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert "only training writes" in lines[0] or "which no report writes" in lines[0]
+    assert any(
+        s in lines[0] for s in ("only training writes", "which no report writes", "is a run folder")
+    )
     assert snapshot(run) == before
     if case == "export over the best policy":  # beside its own files, a run folder takes more
         r = run_cli("export", str(run), "--out", str(run / "policy.safetensors"))
@@ -315,3 +317,15 @@ def test_eval_record_and_export_refuse_what_they_cannot_do_in_one_line(
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], r.stderr
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_a_closed_pipe_ends_quietly():
+    """`td3lab presets | head -1`: the reader closed the pipe; no error line, exit 141."""
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-m", "td3lab", "presets"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    child.stdout.close()  # before it writes: it imports for a while first
+    err = child.stderr.read().decode()
+    assert child.wait(timeout=120) == 141 and err == "", err

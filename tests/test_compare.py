@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import struct
 import subprocess
 import sys
@@ -427,6 +428,8 @@ def test_value_lists_and_seed_ranges() -> None:
     assert compare.split_values("[64,64],[128, 128]") == ["[64,64]", "[128, 128]"]
     assert compare.split_values('"a,b",c') == ['"a,b"', "c"]
     assert compare.parse_seeds("0-2,5") == [0, 1, 2, 5]
+    with pytest.raises(UsageError, match="range '2-0' runs backwards"):
+        compare.parse_seeds("2-0")
     for huge in ("0-100000000000", ",".join(map(str, range(10_001)))):
         with pytest.raises(UsageError, match="names more than 10,000 seeds"):
             compare.parse_seeds(huge)
@@ -645,6 +648,15 @@ def test_a_diverging_run_is_reported_and_the_others_train_on(tmp_path: Path, cap
     text = capsys.readouterr().out
     assert "1 finished, 0 unfinished, 0 new, 1 diverged (skipped); nothing to run" in text, text
     assert "td3 (critic_lr=1e12) seed 0: DIVERGED earlier (" in text, text
+    assert "resume it from its last finite checkpoint" in text, text
+    for path in layout.list_checkpoints(diverging):  # with none, nothing to resume from
+        shutil.copy(path, tmp_path / path.name)
+        path.unlink()
+    assert main([*argv, "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "it has no checkpoint to resume from" in text and "--resume" not in text, text
+    for path in tmp_path.glob("step-*"):
+        shutil.move(path, layout.checkpoint_dir(diverging) / path.name)
     assert main(argv) == 1
     text = capsys.readouterr().out
     assert "0 trained, 1 skipped (already finished), 0 stopped, 0 failed, 1 diverged" in text

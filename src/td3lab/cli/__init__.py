@@ -5,6 +5,7 @@ and handler are in a module of their own here (`presets`, `train`, `eval`, `reco
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -73,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         message = str(e).splitlines()[0] if str(e) else "invalid input"
         print(f"td3lab: error: {message}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `td3lab ... | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no flush error at exit
+        return 141  # 128 + SIGPIPE, as a program killed by it
     except OSError as e:  # the machine's, not the user's input: a full disk, a permission
         where = f" ({e.filename})" if e.filename else ""
         print(f"td3lab: error: {e.strerror or e}{where}", file=sys.stderr)

@@ -55,6 +55,11 @@ def run(args: argparse.Namespace) -> int:
         "return_max": float(r.max()),
         "length_mean": float(result.lengths.mean()),
         "truncated_fraction": float(result.truncated.mean()),
+        # The critics' estimate at each episode's first state against what it earned
+        # (an exported policy has no critics: null)
+        "q_estimate": float(result.q_estimates.mean()) if agent.has_critics else None,
+        "q_min_estimate": float(result.q_min_estimates.mean()) if agent.has_critics else None,
+        "discounted_return": float(result.discounted_returns.mean()),
         "reward_threshold": threshold,
         "solved": solved,
     }
@@ -63,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"{cfg.env_id}: {len(r)} episodes from {path}")
     print(f"return {r.mean():.1f} ± {r.std():.1f}  (min {r.min():.1f}, max {r.max():.1f})")
+    if summary["q_estimate"] is not None:
+        q, disc = summary["q_estimate"], summary["discounted_return"]
+        print(f"Q1(s0) estimate {q:.1f}, discounted return {disc:.1f} (bias {q - disc:+.1f})")
     if threshold is None:
         print("this environment registers no solved threshold")
     elif solved is None:

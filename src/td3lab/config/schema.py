@@ -23,7 +23,7 @@ class NetworkConfig:
     """Architecture shared by the actor and every critic."""
 
     hidden: list[int] = _help("hidden layer sizes", default_factory=lambda: [400, 300])
-    activation: str = _help("hidden activation: relu or leaky_relu", default="relu")
+    activation: str = _help("hidden activation: relu, leaky_relu or elu", default="relu")
     leaky_relu_slope: float = _help("negative slope α of LeakyReLU", default=0.01)
     batch_norm: bool = _help("batch norm after each hidden linear layer", default=False)
     critic_activation: str = _help(

@@ -109,6 +109,8 @@ def parse_seeds(text: str) -> list[int]:
         try:
             if "-" in part[1:]:
                 lo, hi = part.split("-", 1)
+                if int(lo) >= 0 and int(hi) < int(lo):
+                    raise UsageError(f"--seeds range '{part}' runs backwards: write it low-high")
                 if int(hi) - int(lo) >= MAX_SEEDS:  # before a list that size is made
                     raise UsageError(f"--seeds names more than {MAX_SEEDS:,} seeds: '{text}'")
                 seeds += range(int(lo), int(hi) + 1)
@@ -253,6 +255,11 @@ def _folder_state(p: Planned) -> str:
 def diverged_text(p: Planned) -> str:
     """What compare says of a run that diverged in an earlier compare, which it skips."""
     reason = layout.read_status(p.folder).text("reason") or "no reason recorded"
+    if not layout.list_checkpoints(p.folder):
+        return (
+            f"DIVERGED earlier ({reason}), skipped; it has no checkpoint to resume from: to "
+            "train it again, move the folder away"
+        )
     return (
         f"DIVERGED earlier ({reason}), skipped; to train it again, move the folder away or "
         f"resume it from its last finite checkpoint (td3lab train --resume {p.folder})"
