@@ -181,6 +181,7 @@ def test_workers_auto_is_one_training_per_core_that_fits(
     assert planned_split(capsys) == (1, cores)
     monkeypatch.setattr(memory, "available_host", lambda: None)
     monkeypatch.setattr(runinfo, "resolve_device", lambda device: torch.device("cuda"))
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (80 * 2**30, 80 * 2**30))
     assert run_compare(tmp_path / "g", "--workers", "auto", "--dry-run") == 0
     assert planned_split(capsys)[0] == 1
 

@@ -79,7 +79,10 @@ def _check_alone_fits(runs: list[Planned], local: bool) -> None:
             continue
         seen.add(key)
         cfg = from_dict(p.config)
-        obs_dim, act_dim = schedule.env_dims(cfg.env_id)
+        try:
+            obs_dim, act_dim = schedule.env_dims(cfg.env_id)
+        except Exception:  # noqa: BLE001 - a training reports a broken environment itself
+            continue
         try:
             check_fits(cfg, obs_dim, act_dim, resolve_device(cfg.device))
         except UsageError as e:
