@@ -293,6 +293,7 @@ def test_an_out_path_that_cannot_be_a_folder_is_refused_before_training(
     "argv, fragment",
     [
         (["eval", "RUN", "--seed", "-1"], "--seed must be 0 or more"),
+        (["eval", "RUN/best.safetensors", "--checkpoint", "last"], "picks a file in a run folder"),
         (["eval", "RUN", "--episodes", "1000000000000"], "--episodes must be from 1 to"),
         (["record", "RUN", "--out", "OUT/v.gif", "--seed", "-1"], "--seed must be 0 or more"),
         (["record", "RUN", "--out", "OUT/a_file/v.gif"], "a_file is a file"),

@@ -35,7 +35,7 @@ def wrap(text: str) -> str:
 def add_policy_arguments(p: argparse.ArgumentParser) -> None:
     """What eval, record and export take first: the policy, and its environment's id."""
     p.add_argument("run", type=Path, help="run folder, or a checkpoint/policy file")
-    p.add_argument("--checkpoint", default="best", help="best (default), last, or a file path")
+    p.add_argument("--checkpoint", help="in a run folder: best (default), last, or a file path")
     p.add_argument(
         "--env",
         dest="env_id",

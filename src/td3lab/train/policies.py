@@ -45,12 +45,16 @@ def save_policy(path: Path, agent: TD3Agent, cfg: Config, info: dict[str, Any]) 
     ckpt.write_state(path, ckpt.POLICY_FORMAT, cfg, {"agent": networks}, info=info)
 
 
-def policy_file(run: Path, which: str) -> Path:
+def policy_file(run: Path, which: str | None = None) -> Path:
     """The file `eval`, `record` and `export` read: `run` itself if it is a file, else the
-    run folder's `best` policy, its `last` checkpoint, or the path `which`."""
+    run folder's `best` policy (`which` None too), its `last` checkpoint, or the path
+    `which`."""
     run = Path(run)
     if run.is_file():
+        if which is not None:
+            raise UsageError(f"--checkpoint picks a file in a run folder, and {run} is a file")
         return run
+    which = which or "best"
     if not run.exists():
         raise UsageError(f"{run} does not exist")
     if not run.is_dir():
