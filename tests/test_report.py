@@ -638,6 +638,15 @@ def test_impossible_report_options_are_refused(
     assert not out.exists()
 
 
+def test_a_run_whose_run_json_is_broken_says_so(synthetic: Path, tmp_path: Path) -> None:
+    (synthetic / "td3-3c__seed0" / "run.json").write_text("{not json")
+    out = tmp_path / "r"
+    assert main(["report", str(synthetic), "--out", str(out), "--bootstrap", "10"]) == 0
+    md = (out / "report.md").read_text()
+    assert "td3-3c__seed0: run.json is not valid JSON; treated as unfinished" in md
+    assert "no run.json" not in md  # its status column says why, not that it is missing
+
+
 def test_run_in_progress(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     done = tmp_path / "runs" / "td3__seed0"
     write_run(done, "td3", 0, np.linspace(-100, 0, 40), np.zeros(4))

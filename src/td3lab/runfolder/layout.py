@@ -204,10 +204,10 @@ class Status:
 
     @property
     def state(self) -> str:
-        """running, finished, interrupted, failed or diverged; `no run.json` or `unknown`
-        otherwise."""
+        """running, finished, interrupted, failed or diverged; else why not: `no run.json`,
+        `run.json is not valid JSON`, ..., or `unknown`."""
         if self.values is None:
-            return "no run.json"
+            return self.problem or f"no {STATUS}"
         return self.text("status") or "unknown"
 
     @property
