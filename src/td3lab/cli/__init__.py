@@ -5,9 +5,11 @@ and handler are in a module of their own here (`presets`, `train`, `eval`, `reco
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from td3lab.errors import UsageError
@@ -30,6 +32,22 @@ def wrap(text: str) -> str:
     import textwrap
 
     return textwrap.fill(text, width=width())
+
+
+@contextlib.contextmanager
+def acting_policy(path: Path) -> Iterator[None]:
+    """Around `eval`'s and `record`'s episodes: a policy whose action is not finite
+    (`evaluation.check_policy_action`) is the file's fault, one line naming it; numpy's
+    overflow warnings on the way there are no news."""
+    import numpy as np
+
+    from td3lab.errors import StateError
+
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            yield
+    except StateError as e:
+        raise UsageError(f"{path}: {e}") from None
 
 
 def add_policy_arguments(p: argparse.ArgumentParser) -> None:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-from td3lab.cli import add_policy_arguments
-from td3lab.errors import StateError, UsageError
+from td3lab.cli import acting_policy, add_policy_arguments
+from td3lab.errors import UsageError
 
 # More episodes than anyone waits for; the episodes' seeds are made up front.
 MAX_EPISODES = 1_000_000
@@ -24,8 +24,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
-
     from td3lab.train.envs import CLI_EVAL_STREAM, episode_seed, reward_threshold
     from td3lab.train.evaluation import evaluate, is_solved
     from td3lab.train.policies import load_agent, policy_file
@@ -37,11 +35,8 @@ def run(args: argparse.Namespace) -> int:
     path = policy_file(args.run, args.checkpoint)
     cfg, agent, _ = load_agent(path, env_id=args.env_id)
     seeds = [episode_seed(args.seed, CLI_EVAL_STREAM, i) for i in range(args.episodes)]
-    try:
-        with np.errstate(over="ignore", invalid="ignore"):  # a non-finite action is refused
-            result = evaluate(agent, cfg.env_id, seeds, cfg.gamma)
-    except StateError as e:
-        raise UsageError(f"{path}: {e}") from None
+    with acting_policy(path):
+        result = evaluate(agent, cfg.env_id, seeds, cfg.gamma)
     threshold = reward_threshold(cfg.env_id)
     r = result.returns
     solved = is_solved(r, threshold)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from td3lab.cli import add_policy_arguments
-from td3lab.errors import StateError, UsageError
+from td3lab.cli import acting_policy, add_policy_arguments
+from td3lab.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,8 +20,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from td3lab.runfolder.paths import check_output_folder, refuse_run_files
     from td3lab.train.policies import load_agent, policy_file
     from td3lab.train.record import record_video
@@ -36,18 +34,15 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--seed must be 0 or more")
     path = policy_file(args.run, args.checkpoint)
     cfg, agent, _ = load_agent(path, env_id=args.env_id)
-    try:
-        with np.errstate(over="ignore", invalid="ignore"):  # a non-finite action is refused
-            result = record_video(
-                agent,
-                cfg.env_id,
-                args.out,
-                episodes=args.episodes,
-                seed=args.seed,
-                max_frames=args.max_frames,
-            )
-    except StateError as e:
-        raise UsageError(f"{path}: {e}") from None
+    with acting_policy(path):
+        result = record_video(
+            agent,
+            cfg.env_id,
+            args.out,
+            episodes=args.episodes,
+            seed=args.seed,
+            max_frames=args.max_frames,
+        )
     returns = ", ".join(f"{x:.1f}" for x in result.returns)
     print(f"wrote {result.path} ({result.frames} frames); episode returns: {returns}")
     return 0
