@@ -270,6 +270,83 @@ def test_resume_mid_assessment_is_exact(tmp_path, monkeypatch):
             assert torch.equal(value, theirs[key]), f"{name}.{key}"
 
 
+def stop_mid_batch(monkeypatch, t, stops):
+    """Stop trainer `t` by a signal in the middle of a batch: after the n-th update made at
+    step s, for each (s, n) of `stops` (at most one per run)."""
+    loops = []
+    monkeypatch.setattr(loop_module, "catch_signals", lambda lp: loops.append(lp) or {})
+    update, made = t.agent.update, {}
+
+    def counted(batch):
+        update(batch)
+        made[t.step] = made.get(t.step, 0) + 1
+        if (t.step, made[t.step]) in stops:
+            loops[0].stop_signal = signal.SIGINT
+
+    monkeypatch.setattr(t.agent, "update", counted)
+
+
+TD7_PARTS = ["network.hidden=[16, 16]", "sale=true", "sale_dim=8", "sale_hidden=[16]", "lap=true",
+             "target_update_every=50", "target_value_clip=true"]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("stops", "parts"),
+    [
+        ([(400, 50)], []),  # the batch of 200 updates at step 400, its evaluation after it
+        ([(400, 50), (400, 120)], []),  # and stopped again before the resumed run finished it
+        ([(800, 1)], []),  # the run's last step: its final evaluation still to come
+        ([(600, 77)], TD7_PARTS),  # with every part of TD7's update
+    ],
+)
+def test_a_stop_in_the_middle_of_a_batch_is_seen_at_once_and_resumes_exactly(
+    tmp_path, monkeypatch, stops, parts
+):
+    """A batch of TD7's updates at an episode's end may take minutes late in a run: a stop
+    is seen after the update it arrives in, not at the batch's end (compare kills a run
+    that has not stopped 30 s after its signal), and the resumed run makes the batch's
+    remaining updates first, as if never stopped."""
+    cfg = config("keep_checkpoints=5", *parts)
+    full = Trainer(cfg, tmp_path / "full", progress=False)
+    full.run()
+    run, done = tmp_path / "stopped", 0
+    t = Trainer(cfg, run, progress=False)
+    for at, n in stops:
+        stop_mid_batch(monkeypatch, t, {(at, n - done)})
+        with pytest.raises(Interrupted):
+            t.run()
+        monkeypatch.undo()
+        assert layout.checkpoint_step(layout.list_checkpoints(run)[-1].name) == at
+        t = Trainer.resume(run, progress=False)
+        assert t.assessment.pending == 200 - n
+        due = at % cfg.eval_every == 0  # its evaluation still to come
+        assert t.counters.evaluations == at // cfg.eval_every - due
+        done = n
+    t.run()
+    for f in ("episodes.csv", "evals.csv", "train.csv"):
+        assert rows(tmp_path / "full" / f) == rows(run / f), f
+    assert full.assessment.state_dict() == t.assessment.state_dict()
+    assert full.agent.updates == t.agent.updates == 600
+    for name, net in full.agent.networks().items():
+        theirs = t.agent.networks()[name].state_dict()
+        for key, value in net.state_dict().items():
+            assert torch.equal(value, theirs[key]), f"{name}.{key}"
+
+
+def test_a_checkpoint_from_before_batches_could_stop_part_way_still_resumes(tmp_path):
+    """A checkpoint written before `pending` was part of the assessment's state (the runs
+    of December 2026) loads as one with no updates still to make."""
+    cfg = config("checkpoint_episodes=2", "log_every=1000", total_steps=500)
+    t = Trainer(cfg, tmp_path / "run", progress=False)
+    t.run()
+    state = t.state_dict()
+    del state["assessment"]["pending"]
+    fresh = Trainer(cfg, tmp_path / "other", progress=False)
+    fresh.load_state_dict(state)
+    assert fresh.assessment.pending == 0
+    assert fresh.assessment.state_dict() == t.assessment.state_dict()
+
+
 @pytest.mark.parametrize(
     ("key", "value", "says"),
     [
@@ -280,6 +357,8 @@ def test_resume_mid_assessment_is_exact(tmp_path, monkeypatch):
         ("started_at", 100, "training started at step 100"),  # not past learning_starts
         ("min_return", 1e8, "min_return"),
         ("training_started", 1, "training_started 1"),
+        ("pending", 10, "10 updates still to make"),  # mid-assessment, not after one
+        ("pending", -1, "-1 updates still to make"),
     ],
 )
 def test_inconsistent_assessment_is_refused_before_loading(tmp_path, key, value, says):

@@ -6,7 +6,8 @@ when to train.
 `Assessment.end_episode` is the reference's `maybe_train_and_checkpoint`; it returns how
 many updates to run now, one per environment step collected since the last training,
 before each of which the loop calls `before_update` (the reference's switch inside
-`train_and_reset`). Its state is a part of the checkpoint.
+`train_and_reset`). Its state is a part of the checkpoint, with the updates of a batch
+that a stop cut short (`pending`), which the resumed run makes first.
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ from td3lab.config import Config
 NO_RETURN = 1e8
 NO_BEST = -1e8
 KEYS = ("eps_since_update", "steps_since_update", "max_eps", "min_return",
-        "best_min_return", "training_started", "started_at")  # fmt: skip
+        "best_min_return", "training_started", "started_at", "pending")  # fmt: skip
+# Checkpoints written before a batch could stop part-way have no `pending`: none then.
+OPTIONAL = {"pending": 0}
 
 
 class Assessment:
@@ -36,6 +39,7 @@ class Assessment:
         self.best_min_return = NO_BEST
         self.training_started = False
         self.started_at = 0  # the step at whose episode end training started
+        self.pending = 0  # the updates of this step's batch not made yet (a stop cut it short)
 
     def start(self, step: int) -> None:
         """Training starts: the next episode is the policy's first assessed one."""
@@ -70,25 +74,20 @@ class Assessment:
             self.best_min_return *= cfg.checkpoint_reset_weight
             self.max_eps = cfg.checkpoint_episodes_late
 
-    def expected_updates(self, step: int, episode_length: int) -> int:
-        """The updates made by `step`, with the episode in progress `episode_length` steps
-        long: every step since training started, but those not trained yet."""
-        if not self.training_started:
-            return 0
-        return step - self.started_at - self.steps_since_update - episode_length
-
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
         return {key: getattr(self, key) for key in KEYS}
 
-    def check_state_dict(self, state: Any, step: int, episode_length: int) -> int:
+    def check_state_dict(self, state: Any, step: int, episode_length: int) -> tuple[int, int]:
         """The assessment's state at `step`, whose episode in progress is `episode_length`
-        steps long, against the rules that make it; the updates it says were made."""
+        steps long, against the rules that make it; the updates it says were made, and
+        those of this step's batch still to make."""
         cfg = self.cfg
         need(
-            isinstance(state, dict) and set(state) == set(KEYS),
+            isinstance(state, dict) and set(KEYS) - set(OPTIONAL) <= set(state) <= set(KEYS),
             "the policy assessment's state is not td3lab's",
         )
+        state = {**OPTIONAL, **state}
         started, at = state["training_started"], state["started_at"]
         eps, steps = state["eps_since_update"], state["steps_since_update"]
         low, best = state["min_return"], state["best_min_return"]
@@ -110,11 +109,19 @@ class Assessment:
             is_finite(low) and (low == NO_RETURN if eps == 0 else best <= low < NO_RETURN),
             f"min_return {low!r} is impossible after {eps} episodes (best {best!r})",
         )
-        updates = (step - at - steps - episode_length) if started else 0
+        pending = state["pending"]
+        need(
+            is_count(pending, 0, step)
+            and (pending == 0 or (started and eps == 0 and episode_length == 0)),
+            f"{pending!r} updates still to make at step {step} are impossible: a batch "
+            "runs at an episode's end, after its assessment",
+        )
+        updates = (step - at - steps - episode_length - pending) if started else 0
         need(
             updates >= 0,
-            f"{steps} steps not trained yet and {episode_length} in progress, but training "
-            f"started at step {at} and the checkpoint is at step {step}",
+            f"{steps} steps not trained yet, {pending} updates still to make and "
+            f"{episode_length} steps in progress, but training started at step {at} and the "
+            f"checkpoint is at step {step}",
         )
         switched = updates > cfg.checkpoint_switch_updates
         want = cfg.checkpoint_episodes_late if switched else cfg.checkpoint_episodes
@@ -123,10 +130,11 @@ class Assessment:
             f"max_eps {state['max_eps']!r} with {eps} episodes assessed should be {want} "
             f"after {updates} updates",
         )
-        return updates
+        return updates, pending
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Load a state that `check_state_dict` has passed."""
+        state = {**OPTIONAL, **state}
         for key in KEYS:
             value = state[key]
             setattr(self, key, float(value) if key.endswith("return") else value)

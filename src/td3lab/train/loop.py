@@ -75,18 +75,22 @@ class Loop:
             for m in members:
                 m.start(started)
             handlers = catch_signals(self)
-            while self.step < cfg.total_steps:
+            while self.step < cfg.total_steps or self._batch_cut_short():
                 self._stop_if_diverged()
                 if self.stop_signal is not None:
                     self.save_checkpoints()
                     for m in members:
                         m.write_status("interrupted")
                     raise Interrupted(self.stop_signal, self.step)
-                if self._checkpoint_due(self.step):
-                    self.save_checkpoints()
-
-                ended = self._collect(bar)
-                self._learn(bar, ended[0])
+                if self._batch_cut_short():  # resumed in the middle of a batch: its rest first
+                    learned = self._train_batch()
+                else:
+                    if self._checkpoint_due(self.step):
+                        self.save_checkpoints()
+                    ended = self._collect(bar)
+                    learned = self._learn(bar, ended[0])
+                if not learned:  # a stop cut the batch short: checkpointed as it is, above
+                    continue
 
                 if self._eval_due(self.step):
                     self._evaluate()
@@ -110,20 +114,20 @@ class Loop:
             for m in members:
                 m.close_logs(quiet=True)
 
-    def _learn(self, bar: tqdm, ended: tuple[int, float] | None) -> None:
+    def _learn(self, bar: tqdm, ended: tuple[int, float] | None) -> bool:
         """One update per environment step once past the random phase (with train_freq
         K > 1: K updates back to back every K steps); with policy checkpoints, at episode
-        ends (`_train_at_episode_end`). `ended`: the lead member's episode that just ended."""
+        ends (`_train_at_episode_end`). `ended`: the lead member's episode that just ended.
+        Whether this step's updates are all made (a stop may cut TD7's batch short)."""
         cfg, step = self.cfg, self.step
         if cfg.policy_checkpoints:
-            self._train_at_episode_end(ended)
-            return
+            return self._train_at_episode_end(ended)
         if step < cfg.learning_starts or step % cfg.train_freq != 0:
-            return
+            return True
         if cfg.lap:  # each batch sampled after the last update's priorities
             for _ in range(cfg.train_freq):
                 self._update(step, self._sample())
-            return
+            return True
         batches = [(step, self._sample()) for _ in range(cfg.train_freq)]
         # A critic-only update leaves the actor as it is, so the next step's action does
         # not wait for it: collect that step first and run both updates back to back. The
@@ -134,6 +138,7 @@ class Loop:
             batches.append((self.step, self._sample()))
         for at, batch in batches:
             self._update(at, batch)
+        return True
 
     def _progress_bar(self) -> tqdm:
         cfg, k = self.cfg, len(self.members)
@@ -173,22 +178,41 @@ class Loop:
         bar.update(len(members))
         return ended
 
-    def _train_at_episode_end(self, ended: tuple[int, float] | None) -> None:
+    def _train_at_episode_end(self, ended: tuple[int, float] | None) -> bool:
         """TD7's policy checkpoints (a single run): at an episode's end, its assessment
         (`Assessment.end_episode`) says whether to keep the policy and how many updates to
-        run now, one per step collected since the last training. Training starts at the
-        first episode end past `learning_starts` (that episode is not assessed)."""
+        run now, one per step collected since the last training (`_train_batch`). Training
+        starts at the first episode end past `learning_starts` (that episode is not
+        assessed). Whether the batch ran to its end."""
         (m,) = self.members
         assessment = m.assessment
         if ended is None:
-            return
+            return True
         if not assessment.training_started:
             if self.step > self.cfg.learning_starts:
                 assessment.start(self.step)
-            return
-        for _ in range(assessment.end_episode(*ended, m.agent.keep_policy)):
+            return True
+        assessment.pending = assessment.end_episode(*ended, m.agent.keep_policy)
+        return self._train_batch()
+
+    def _batch_cut_short(self) -> bool:
+        """Whether a stop cut this step's batch of TD7's updates short."""
+        assessment = self.members[0].assessment
+        return assessment is not None and assessment.pending > 0
+
+    def _train_batch(self) -> bool:
+        """The updates of this step's batch not made yet (`Assessment.pending`): thousands
+        of them late in a run, minutes, so a stop is seen between any two, and the
+        checkpoint keeps the rest for the resumed run. Whether the batch ran to its end."""
+        (m,) = self.members
+        assessment = m.assessment
+        while assessment.pending:
+            if self.stop_signal is not None:
+                return False
             assessment.before_update(m.agent.updates)
             self._update(self.step, self._sample())
+            assessment.pending -= 1
+        return True
 
     def _act(self) -> list[np.ndarray] | np.ndarray:
         """μ(s) of every member: its own agent's for a single run, else all K at once."""

@@ -59,9 +59,12 @@ class Counters:
             "csv_rows": dict(self.csv_rows),
         }
 
-    def check_state_dict(self, state: Any, cfg: Config, updates: int | None = None) -> None:
+    def check_state_dict(
+        self, state: Any, cfg: Config, updates: int | None = None, mid_batch: bool = False
+    ) -> None:
         """The counters against the config's schedule and against each other; `updates`:
-        the updates made, where they do not follow from the step (`expected_counts`)."""
+        the updates made, where they do not follow from the step, `mid_batch`: a stop cut
+        this step's batch short (`expected_counts`)."""
         keys = {"step", "episode", "evaluations", "best_eval", "last_return", "last_eval",
                 "wall_time", "csv_rows"}  # fmt: skip
         need(
@@ -75,7 +78,7 @@ class Counters:
         )
         episode = state["episode"]
         need(is_count(episode, 0, step), f"episode {episode!r} is impossible")
-        counts = expected_counts(cfg, step, updates)
+        counts = expected_counts(cfg, step, updates, mid_batch)
         evaluations = state["evaluations"]
         need(
             is_count(evaluations) and evaluations == counts["evaluations"],
@@ -233,10 +236,13 @@ def load_global_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
 
 
-def expected_counts(cfg: Config, step: int, updates: int | None = None) -> dict[str, int]:
+def expected_counts(
+    cfg: Config, step: int, updates: int | None = None, mid_batch: bool = False
+) -> dict[str, int]:
     """What a run's counters are after `step` steps: the loop's schedule, counted.
     `updates`: the updates made, where they do not follow from the step (with policy
-    checkpoints, `Assessment.check_state_dict` gives them)."""
+    checkpoints, `Assessment.check_state_dict` gives them); `mid_batch`: a stop cut this
+    step's batch short, so this step's evaluation, if one is due, is still to come."""
     if updates is None:
         first = max(cfg.learning_starts, 1)  # the first step whose update may run
         rounds = step // cfg.train_freq - (first - 1) // cfg.train_freq if step >= first else 0
@@ -245,6 +251,7 @@ def expected_counts(cfg: Config, step: int, updates: int | None = None) -> dict[
     if cfg.eval_episodes > 0:
         evaluations = step // cfg.eval_every
         evaluations += step == cfg.total_steps and step % cfg.eval_every != 0
+        evaluations -= mid_batch and (step % cfg.eval_every == 0 or step == cfg.total_steps)
     return {
         "updates": updates,
         "train_rows": updates // cfg.log_every,
@@ -302,7 +309,7 @@ class Parts:
         need(isinstance(state, dict), "no checkpoint state")
         wrong = sorted(set(state) ^ parts(cfg))
         need(not wrong, f"checkpoint state has the parts {wrong} wrong")
-        updates = None
+        updates, pending = None, 0
         if self.assessment is not None:
             loop = state["loop"]
             need(
@@ -314,10 +321,10 @@ class Parts:
             step = loop["step"]
             self.episode.check_state_dict(state["episode"], step, episode_start(loop["episode"]))
             length = state["episode"]["actions"].shape[0]
-            updates = self.assessment.check_state_dict(state["assessment"], step, length)
-        self.counters.check_state_dict(state["loop"], cfg, updates)
+            updates, pending = self.assessment.check_state_dict(state["assessment"], step, length)
+        self.counters.check_state_dict(state["loop"], cfg, updates, pending > 0)
         step = state["loop"]["step"]
-        counts = expected_counts(cfg, step, updates)
+        counts = expected_counts(cfg, step, updates, pending > 0)
         started = episode_start(state["loop"]["episode"])
         self.episode.check_state_dict(state["episode"], step, started)
         self.agent.check_state_dict(state["agent"], updates=counts["updates"])
