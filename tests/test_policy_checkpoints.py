@@ -13,6 +13,7 @@ import torch
 
 from td3lab.algo.agent import TD3Agent
 from td3lab.algo.population import PopulationAgent
+from td3lab.cli import main
 from td3lab.config import resolve
 from td3lab.errors import StateError, UsageError
 from td3lab.runfolder import layout
@@ -322,7 +323,10 @@ def test_a_stop_in_the_middle_of_a_batch_is_seen_at_once_and_resumes_exactly(
         due = at % cfg.eval_every == 0  # its evaluation still to come
         assert t.counters.evaluations == at // cfg.eval_every - due
         done = n
-    t.run()
+    t.close_logs()  # resumed as a user would, whose run may be cut short at its last step
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    t = Trainer.resume(run, progress=False)  # its final checkpoint
+    assert t.trained and layout.read_status(run).finished(cfg.total_steps)
     for f in ("episodes.csv", "evals.csv", "train.csv"):
         assert rows(tmp_path / "full" / f) == rows(run / f), f
     assert full.assessment.state_dict() == t.assessment.state_dict()
@@ -403,7 +407,6 @@ def test_policy_checkpoints_refuse_train_freq_and_populations(tmp_path, capsys):
         args.population = mode
         assert [len(job) for job in sweep_jobs.populations(runs, args)] == [1, 1]
     # `train --resume A B` on such folders: one line, nothing written
-    from td3lab.cli import main
 
     folders = []
     for s in (0, 1):

@@ -225,7 +225,7 @@ def _resume(run: Path, args: argparse.Namespace) -> Any:
             f"{trainer.cfg.total_steps:,} steps",
             file=sys.stderr,
         )
-    if trainer.step >= trainer.cfg.total_steps:
+    if trainer.trained:
         trainer.complete()
         print(f"td3lab: {run} already finished ({trainer.step} steps)", file=sys.stderr)
         return None

@@ -104,6 +104,13 @@ class Member:
         return self.counters.step
 
     @property
+    def trained(self) -> bool:
+        """Whether nothing is left to train: at total_steps, and no batch of TD7's updates
+        cut short there by a stop (its rest and the final evaluation still to make)."""
+        pending = self.assessment.pending if self.assessment is not None else 0
+        return self.step >= self.cfg.total_steps and not pending
+
+    @property
     def obs(self) -> np.ndarray:
         """The observation the next action is for."""
         return self.episode.obs
