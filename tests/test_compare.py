@@ -802,3 +802,15 @@ def test_a_training_imports_the_td3lab_that_started_it(monkeypatch) -> None:
     monkeypatch.delenv("PYTHONPATH", raising=False)
     first = Path(child_env(1)["PYTHONPATH"].split(os.pathsep)[0])
     assert first / "td3lab" == Path(td3lab.__file__).resolve().parent
+
+
+def test_the_header_says_how_progress_will_show(monkeypatch):
+    """A bar on a terminal, a block of lines every N s in a log, or nothing with 0."""
+    from td3lab.sweep.local import progress_shown
+
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: False)
+    assert progress_shown(60.0) == "progress every 60 s"
+    assert progress_shown(0.0) == "no progress lines"
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    assert progress_shown(60.0) == "a progress bar below"
+    assert progress_shown(0.0) == "no progress lines"

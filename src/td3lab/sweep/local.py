@@ -70,8 +70,7 @@ def run(options: CompareOptions, command: Command) -> int:
     lock = layout.lock_sweep(out)  # held until this process exits
     layout.record_command(out, list(options.argv))
     if todo:
-        shown = f"progress every {every:g} s" if every else "no progress lines"
-        print(f"  each run's log: {logs}/RUN.log; {shown}", flush=True)
+        print(f"  each run's log: {logs}/RUN.log; {progress_shown(every)}", flush=True)
     pool = Pool(runs, jobs, out, every, workers)
     try:
         stopped = pool.train(lambda job: command(train_job(job, options, threads)), threads)
@@ -79,6 +78,13 @@ def run(options: CompareOptions, command: Command) -> int:
         if lock is not None:
             lock.close()
     return pool.tally.summary() if stopped is None else stopped
+
+
+def progress_shown(every: float) -> str:
+    """How the sweep's progress will show (`JobProgress`): a bar on a terminal, else lines."""
+    if not every:
+        return "no progress lines"
+    return "a progress bar below" if sys.stdout.isatty() else f"progress every {every:g} s"
 
 
 class Pool:
