@@ -140,6 +140,13 @@ STATE_EDITS = {
     "best_eval NaN": lambda s: s["loop"].update(
         best_eval=[float("nan"), s["loop"]["best_eval"][1]]
     ),
+    "best_eval planted": lambda s: s["loop"].update(best_eval=[1e9, s["loop"]["best_eval"][1]]),
+    "best_eval not at an evaluation": lambda s: s["loop"].update(
+        best_eval=[s["loop"]["best_eval"][0], s["loop"]["best_eval"][1] + 1]
+    ),
+    "best_eval below the last": lambda s: s["loop"].update(
+        best_eval=[s["loop"]["last_eval"] - 1, s["loop"]["best_eval"][1]]
+    ),
     "numpy rng": lambda s: s["exploration"]["rng"].update(bit_generator="MT19937"),
     "numpy rng all zeros": lambda s: s["exploration"]["rng"].update(state={"state": 0, "inc": 0}),
     "learning rate": lambda s: s["agent"]["actor_optimizer"]["param_groups"][0].update(lr=5.0),
@@ -157,6 +164,19 @@ def test_rewritten_state_is_refused_before_any_file_changes(tmp_path, reference,
     rewrite(layout.list_checkpoints(run)[-1], state=STATE_EDITS[edit])
     err = refused_resume(run)
     assert "step-000002000.safetensors" in err
+
+
+def test_evaluations_whose_best_is_not_the_checkpoints_are_refused(tmp_path, reference):
+    """The best evaluation decides when best_policy is saved: evals.csv and the checkpoint
+    must agree on it (either planted alone would keep a better policy from being saved)."""
+    run = copy_run(reference, tmp_path / "run")
+    path = run / "evals.csv"
+    header, first, *rest = path.read_text().splitlines(keepends=True)
+    values = first.split(",")
+    values[1] = "1000000000.0"  # return_mean
+    path.write_text(header + ",".join(values) + "".join(rest))
+    err = refused_resume(run)
+    assert "evals.csv's (1000000000.0, " in err and "step-000002000.safetensors" in err
 
 
 def test_csv_rows_beyond_the_files_are_refused_before_truncating_any(tmp_path, reference):

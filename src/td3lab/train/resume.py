@@ -9,6 +9,7 @@ other fault of a checkpoint or of the folder is refused before a file is changed
 from __future__ import annotations
 
 import csv
+import io
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -78,10 +79,12 @@ def open_run(
     later = [p for p in found if until is not None and layout.checkpoint_step(p.name) > until]
     found = [p for p in found if p not in later]
     damaged: list[tuple[Path, str]] = []
+    loaded: Path | None = None
     for path in reversed(found):
         try:
             load_checkpoint(path, trainer.cfg, run, trainer.load_state_dict)
             trainer.resumed_from = trainer.last_checkpoint = trainer.counters.step
+            loaded = path
             break
         except ckpt.DamagedFile as e:
             damaged.append((path, str(e)))
@@ -91,16 +94,43 @@ def open_run(
         if until:  # a population's step that this run does not have
             raise UsageError(f"{run} has no checkpoint at or before step {until:,}")
         trainer.resumed_from = 0  # killed before its first checkpoint: start over
-    check_logs(run, trainer.counters.csv_rows)
+    check_logs(run, trainer.counters.csv_rows, (trainer.counters.best_eval, loaded))
     return trainer, (damaged, later)
 
 
-def check_logs(run: Path, rows: dict[str, int]) -> None:
+def check_logs(
+    run: Path,
+    rows: dict[str, int],
+    best: tuple[tuple[float, int] | None, Path | None] | None = None,
+) -> None:
     """Refuse a CSV of the run that `settle` could not cut to the `rows` its checkpoint saw
-    (too short, or with columns this td3lab does not write), naming it, before any file
-    changes."""
+    (too short, or with columns this td3lab does not write), and given `best` (the
+    checkpoint's best evaluation, which decides when the best policy is saved, and the
+    checkpoint), evaluations whose best is another, naming them, before any file changes."""
     for name, header in layout.LOGS.items():
-        truncated_rows(layout.log_path(run, name), header, rows[name])
+        path = layout.log_path(run, name)
+        kept = truncated_rows(path, header, rows[name])
+        if name == "evals" and best is not None:
+            found, (said, checkpoint) = best_evaluation(kept.decode(errors="replace")), best
+            if found != said:
+                raise UsageError(
+                    f"{checkpoint or 'the run'}: its best evaluation (return, step) {said!r} "
+                    f"is not {path.name}'s {found!r}"
+                )
+
+
+def best_evaluation(text: str) -> tuple[float, int] | None:
+    """The first of the highest mean returns in evals.csv's `text`, and its step: what the
+    loop keeps as its best evaluation. None where none can be read."""
+    best = None
+    try:
+        for row in csv.DictReader(io.StringIO(text)):
+            value, step = float(row["return_mean"]), int(row["step"])
+            if best is None or value > best[0]:
+                best = (value, step)
+    except (KeyError, TypeError, ValueError, csv.Error):
+        return None
+    return best
 
 
 def load_checkpoint(path: Path, cfg: Config, run: Path, load: Callable[[Any], None]) -> None:

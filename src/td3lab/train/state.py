@@ -110,6 +110,15 @@ class Counters:
             last_eval is None if not evaluated else is_finite(last_eval),
             f"last_eval {last_eval!r} is impossible",
         )
+        # The best is an evaluation's, at least the last one's (a planted best would keep
+        # the run's best policy from ever being saved again).
+        need(
+            not evaluated
+            and best is None
+            or (best[1] % cfg.eval_every == 0 or best[1] == cfg.total_steps)
+            and best[0] >= last_eval,
+            f"best_eval {best!r} is not one of the run's evaluations (the last: {last_eval!r})",
+        )
         need(
             last_return is None if episode == 0 else is_finite(last_return),
             f"last_return {last_return!r} is impossible",
