@@ -330,3 +330,24 @@ def test_a_closed_pipe_ends_quietly():
     child.stdout.close()  # before it writes: it imports for a while first
     err = child.stderr.read().decode()
     assert child.wait(timeout=120) == 141 and err == "", err
+
+
+def test_ctrl_c_before_training_catches_signals_is_one_line(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while a run is being set up (imports, networks, the first environment), before
+    the loop's own handler saves a checkpoint: one line and exit 130, no traceback; the
+    folder so far resumes as one killed before its first checkpoint."""
+    from td3lab.cli import main
+    from td3lab.train import loop
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "catch_signals", interrupted)  # the folder is made by then
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "300", *SMALL]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "td3lab: interrupted"
+    monkeypatch.undo()
+    r = run_cli("train", "--resume", str(out))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "run.json").read_text())["status"] == "finished"
