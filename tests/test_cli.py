@@ -333,21 +333,75 @@ def test_a_closed_pipe_ends_quietly():
 
 
 def test_ctrl_c_before_training_catches_signals_is_one_line(tmp_path, monkeypatch, capsys):
-    """Ctrl-C while a run is being set up (imports, networks, the first environment), before
-    the loop's own handler saves a checkpoint: one line and exit 130, no traceback; the
-    folder so far resumes as one killed before its first checkpoint."""
+    """A KeyboardInterrupt before the loop catches signals (`main` called from Python, or
+    `compare`, which keeps Python's Ctrl-C): one line and exit 130, no traceback, and no
+    folder yet. A stop while the run starts (its folder being made) is the loop's: a
+    checkpoint at that step, then the run resumes as if never stopped."""
     from td3lab.cli import main
     from td3lab.train import loop
+    from td3lab.train.member import Member
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(loop, "catch_signals", interrupted)  # the folder is made by then
+    monkeypatch.setattr(loop, "catch_signals", interrupted)
     out = tmp_path / "run"
     argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "300", *SMALL]
     assert main([*argv, "--out", str(out), "--no-progress"]) == 130
     assert capsys.readouterr().err.splitlines()[-1] == "td3lab: interrupted"
+    assert not out.exists()
+    monkeypatch.undo()
+
+    loops, start = [], Member.start
+    catch = loop.catch_signals
+    monkeypatch.setattr(loop, "catch_signals", lambda lp: loops.append(lp) or catch(lp))
+
+    def start_then_stop(self, started):
+        start(self, started)
+        loops[0].stop_signal = 2  # arrived while the folder was being made
+
+    monkeypatch.setattr(Member, "start", start_then_stop)
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 130
+    assert "stopped at step 0; checkpoint saved" in capsys.readouterr().err
     monkeypatch.undo()
     r = run_cli("train", "--resume", str(out))
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "run.json").read_text())["status"] == "finished"
+    whole = tmp_path / "whole"
+    assert main([*argv, "--out", str(whole), "--no-progress"]) == 0
+    for name in ("episodes.csv", "evals.csv"):
+        assert rows_of(out / name) == rows_of(whole / name), name
+
+
+def rows_of(path):
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("after_s", [0.2, 1.0, 2.5])
+def test_ctrl_c_of_a_starting_program_is_quiet(tmp_path, after_s):
+    """Ctrl-C of `td3lab train` while it imports or sets up: the program ends as SIGTERM
+    ends it, no traceback (a KeyboardInterrupt inside torch's import could even abort);
+    once training catches it, a checkpoint and its one line. Either way the run resumes."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "3000", *SMALL]
+    child = subprocess.Popen(
+        [sys.executable, "-m", "td3lab", *argv, "--out", str(out), "--no-progress"],
+        stderr=subprocess.PIPE,
+        text=True,
+        # as from a terminal: a test run in the background inherits SIGINT ignored
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    time.sleep(after_s)
+    child.send_signal(signal.SIGINT)
+    err = child.communicate(timeout=300)[1]
+    assert "Traceback" not in err and "Error" not in err, err
+    assert child.returncode in (-signal.SIGINT, 130), (child.returncode, err)
+    if out.exists():
+        r = run_cli("train", "--resume", str(out))
+        assert r.returncode == 0, r.stderr

@@ -1,9 +1,8 @@
-import sys
+import signal
 
-try:
-    from td3lab.cli import main
-except KeyboardInterrupt:  # Ctrl-C while importing torch: nothing started yet
-    print("td3lab: interrupted", file=sys.stderr)
-    sys.exit(130)
+# Ctrl-C while the imports run ends the process quietly (`cli.quiet_ctrl_c`).
+signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+from td3lab.cli import main  # noqa: E402
 
 raise SystemExit(main())

@@ -8,6 +8,7 @@ import argparse
 import contextlib
 import os
 import shutil
+import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -75,14 +76,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def quiet_ctrl_c() -> None:
+    """Ctrl-C ends a program as SIGTERM does, without a traceback: while it imports and
+    sets up (where a KeyboardInterrupt inside torch's or NumPy's import can even abort),
+    and in the commands that write their files whole or not at all. Training catches it
+    itself (`train.signals`) to checkpoint, and `compare` to stop its trainings."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # run as a program, not called from Python: jemalloc, if found
         from td3lab.train import allocator
 
         allocator.reexec_with_jemalloc(sys.argv[1:])
+        quiet_ctrl_c()
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        if argv is None and args.command == "compare":  # it stops its trainings itself
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         args.argv = list(sys.argv[1:] if argv is None else argv)  # what compare records
         if args.command is None:  # bare `td3lab`: what it can do
             parser.print_help()

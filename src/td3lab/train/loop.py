@@ -72,9 +72,9 @@ class Loop:
         bar = self._progress_bar()
         handlers: dict[int, Any] = {}
         try:
+            handlers = catch_signals(self)  # first: a stop while starting is one too
             for m in members:
                 m.start(started)
-            handlers = catch_signals(self)
             while self.step < cfg.total_steps or self._batch_cut_short():
                 self._stop_if_diverged()
                 if self.stop_signal is not None:
