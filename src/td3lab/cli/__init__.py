@@ -76,12 +76,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def quiet_ctrl_c() -> None:
-    """Ctrl-C ends a program as SIGTERM does, without a traceback: while it imports and
-    sets up (where a KeyboardInterrupt inside torch's or NumPy's import can even abort),
-    and in the commands that write their files whole or not at all. Training catches it
-    itself (`train.signals`) to checkpoint, and `compare` to stop its trainings."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+# What each command imports that a KeyboardInterrupt must not land in: torch's import
+# can abort the process on one (a C++ exception), NumPy's half-imported module breaks.
+HEAVY = {
+    "train": ("torch", "gymnasium"),
+    "eval": ("torch", "gymnasium"),
+    "record": ("torch", "gymnasium"),
+    "export": ("torch",),
+    "compare": ("torch",),
+    "report": ("numpy", "matplotlib.pyplot"),
+}
+
+
+def import_quietly(command: str | None) -> None:
+    """The command's heavy imports with Ctrl-C ending the process as SIGTERM does, then
+    Python's Ctrl-C back: from there a KeyboardInterrupt removes any half-written file
+    (`runfolder.files`) and `main` says so in one line; training catches it itself
+    (`train.signals`) to checkpoint."""
+    import importlib
+
+    default = signal.signal(signal.SIGINT, signal.SIG_DFL)
+    for module in HEAVY.get(command or "", ()):
+        importlib.import_module(module)
+    signal.signal(signal.SIGINT, default)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,12 +106,11 @@ def main(argv: list[str] | None = None) -> int:
         from td3lab.train import allocator
 
         allocator.reexec_with_jemalloc(sys.argv[1:])
-        quiet_ctrl_c()
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
-        if argv is None and args.command == "compare":  # it stops its trainings itself
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+        if argv is None:
+            import_quietly(args.command)
         args.argv = list(sys.argv[1:] if argv is None else argv)  # what compare records
         if args.command is None:  # bare `td3lab`: what it can do
             parser.print_help()
