@@ -814,3 +814,23 @@ def test_the_header_says_how_progress_will_show(monkeypatch):
     monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
     assert progress_shown(60.0) == "a progress bar below"
     assert progress_shown(0.0) == "no progress lines"
+
+
+def test_a_stop_counts_the_runs_that_finished_during_it_as_finished(
+    fake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """Ctrl-C of compare while its trainings end: a run that finished before it stopped is
+    said to have finished, not to have been stopped (its rerun skips it)."""
+    from td3lab.sweep import local
+
+    def interrupt_once_ended(self) -> None:
+        for proc in self.running:
+            proc.wait()  # every training finished, not yet judged
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(local.Pool, "_reap", interrupt_once_ended)
+    monkeypatch.setenv("FAKE_STOP", "td3")
+    out = tmp_path / "cmp"
+    assert run_compare(out, "--workers", "2") == 130
+    err = capsys.readouterr().err
+    assert "interrupted; 1 run(s) stopped, 1 finished meanwhile." in err, err

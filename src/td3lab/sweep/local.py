@@ -115,10 +115,13 @@ class Pool:
                 self._reap()
         except KeyboardInterrupt:
             _stop(self.running)
+            runs = [p for job, _, _ in self.running.values() for p in job]
+            done = sum(layout.read_status(p.folder).finished(p.total_steps) for p in runs)
+            ended = f"{len(runs) - done} run(s) stopped" + (
+                f", {done} finished meanwhile" if done else ""
+            )
             print(
-                f"td3lab compare: interrupted; {sum(len(j) for j, _, _ in self.running.values())} "
-                "run(s) stopped. "
-                "Rerun the same command to continue.",
+                f"td3lab compare: interrupted; {ended}. Rerun the same command to continue.",
                 file=sys.stderr,
             )
             return 130
