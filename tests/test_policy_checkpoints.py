@@ -337,6 +337,28 @@ def test_a_stop_in_the_middle_of_a_batch_is_seen_at_once_and_resumes_exactly(
             assert torch.equal(value, theirs[key]), f"{name}.{key}"
 
 
+def test_a_run_cut_short_in_its_last_batch_extends_exactly(tmp_path, monkeypatch):
+    """Stopped part-way through the batch at its end, step 600 (no multiple of eval_every,
+    its final evaluation still to come), a run extends to 800 exactly: the run trained to
+    800 from the start makes that batch and no evaluation at 600."""
+    full = Trainer(config("keep_checkpoints=5"), tmp_path / "full", progress=False)
+    full.run()
+    run = tmp_path / "cut"
+    t = Trainer(config("keep_checkpoints=5", total_steps=600), run, progress=False)
+    stop_mid_batch(monkeypatch, t, {(600, 5)})
+    with pytest.raises(Interrupted):
+        t.run()
+    monkeypatch.undo()
+    assert main(["train", "--resume", str(run), "--total-steps", "800", "--no-progress"]) == 0
+    for f in ("episodes.csv", "evals.csv", "train.csv"):
+        assert rows(tmp_path / "full" / f) == rows(run / f), f
+    t = Trainer.resume(run, progress=False)
+    for name, net in full.agent.networks().items():
+        theirs = t.agent.networks()[name].state_dict()
+        for key, value in net.state_dict().items():
+            assert torch.equal(value, theirs[key]), f"{name}.{key}"
+
+
 def test_a_checkpoint_from_before_batches_could_stop_part_way_still_resumes(tmp_path):
     """A checkpoint written before `pending` was part of the assessment's state (the runs
     of December 2026) loads as one with no updates still to make."""

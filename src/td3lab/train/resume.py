@@ -224,7 +224,9 @@ def check_extension(cfg: Config, total_steps: int, done: int, run: Path) -> None
             "would shorten it, and a run can only be extended"
         )
     odd_end = total_steps > old and cfg.eval_episodes > 0 and old % cfg.eval_every
-    if odd_end and (done >= old or _evaluated_at(run, old)):
+    # evals.csv, not the checkpoint's step: a TD7 batch cut short at the old end has its
+    # checkpoint there but not yet the evaluation that follows the batch.
+    if odd_end and _evaluated_at(run, old):
         raise UsageError(
             f"{run} cannot be extended exactly: it evaluated at its end, step {old:,}, no "
             f"multiple of eval_every={cfg.eval_every:,}; a run trained to {total_steps:,} "
