@@ -590,3 +590,31 @@ def test_a_resumed_run_keeps_the_precision_it_trained_with(tmp_path):
         ]
     finally:
         trainer.close_logs()
+
+
+def test_tensorboard_keeps_the_events_up_to_the_checkpoint_resumed_from(tmp_path):
+    """Resumed from its checkpoint at step 1000 after a kill (the later ones gone), a run's
+    TensorBoard scalars are each step's once: the killed run's past 1000 are purged, and
+    the evaluation at 1000, made before that checkpoint, is kept."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from td3lab.config import resolve
+
+    sets = ["network.hidden=[16]", "batch_size=16", "learning_starts=100", "log_every=100",
+            "eval_every=500", "eval_episodes=1", "checkpoint_every=500", "keep_checkpoints=5",
+            "compile=false", "precision=fp32"]  # fmt: skip
+    cfg = resolve(algo="td3", env_id="Pendulum-v1", seed=1, total_steps=1500, sets=sets)
+    run = tmp_path / "run"
+    Trainer(cfg, run, progress=False).run()
+    for path in layout.list_checkpoints(run):
+        if layout.checkpoint_step(path.name) > 1000:
+            path.unlink()
+    resumed = Trainer.resume(run, progress=False)
+    assert resumed.step == 1000
+    resumed.run()
+    events = EventAccumulator(str(run / layout.TENSORBOARD))
+    events.Reload()
+    steps = [e.step for e in events.Scalars("eval/return_mean")]
+    assert steps == [500, 1000, 1500]
+    train = [e.step for e in events.Scalars("train/critic_loss")]
+    assert train == sorted(train) and len(train) == len(set(train)) == 14

@@ -238,7 +238,7 @@ class TensorBoard:
             from torch.utils.tensorboard import SummaryWriter
 
             _quiet_writer_threads()
-            # purge_step makes TensorBoard drop the killed run's events past the checkpoint.
+            # purge_step: TensorBoard drops the events from that step on, written before.
             with self._naming_errors():
                 self.writer = SummaryWriter(log_dir=str(folder), purge_step=purge_step)
 

@@ -266,7 +266,12 @@ class Member:
             name: CsvLog(layout.log_path(self.out, name), header)
             for name, header in layout.LOGS.items()
         }
-        self.tb = TensorBoard(self.out / layout.TENSORBOARD, purge_step=self.resumed_from)
+        # TensorBoard drops a killed run's events from `purge_step` on: those past the
+        # checkpoint. Its own step's (an evaluation, an episode's end) came before it.
+        resumed = self.resumed_from
+        self.tb = TensorBoard(
+            self.out / layout.TENSORBOARD, None if resumed is None else resumed + 1
+        )
 
     def close_tensorboard(self) -> None:
         """TensorBoard's last flush, whose errors count before run.json says finished."""
