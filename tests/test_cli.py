@@ -405,3 +405,26 @@ def test_ctrl_c_of_a_starting_program_is_quiet(tmp_path, after_s):
     if out.exists():
         r = run_cli("train", "--resume", str(out))
         assert r.returncode == 0, r.stderr
+
+
+def test_a_program_started_with_sigint_ignored_keeps_ignoring_it_while_it_starts(tmp_path):
+    """`td3lab train ... &` from a script inherits SIGINT ignored: a SIGINT while it imports
+    does not end it (the quiet Ctrl-C is for a terminal's)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "300", *SMALL]
+    child = subprocess.Popen(
+        [sys.executable, "-m", "td3lab", *argv, "--out", str(out), "--no-progress"],
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    time.sleep(0.3)
+    child.send_signal(signal.SIGINT)
+    err = child.communicate(timeout=300)[1]
+    assert child.returncode == 0, err
+    assert json.loads((out / "run.json").read_text())["status"] == "finished"

@@ -179,6 +179,24 @@ def test_evaluations_whose_best_is_not_the_checkpoints_are_refused(tmp_path, ref
     assert "evals.csv's (1000000000.0, " in err and "step-000002000.safetensors" in err
 
 
+@pytest.mark.parametrize(
+    ("step", "value", "says"),
+    [(1, 0.0, "best_eval"), (0, 1.0, "best_eval")],  # step +1: no evaluation step
+)
+def test_a_best_evaluation_the_counters_cannot_have_is_refused(reference, step, value, says):
+    """Without evals.csv (the state alone): a best at no evaluation step, or below the last
+    evaluation, is refused before anything loads."""
+    from td3lab.errors import StateError
+    from td3lab.train.state import Counters
+
+    state = ckpt.read_state(ckpt.read(layout.list_checkpoints(reference)[-1]))["loop"]
+    cfg = ckpt.read(layout.list_checkpoints(reference)[-1]).config()
+    best, last = state["best_eval"], state["last_eval"]
+    state["best_eval"] = [best[0] if step else last - value, best[1] + step]
+    with pytest.raises(StateError, match=says):
+        Counters().check_state_dict(state, cfg)
+
+
 def test_csv_rows_beyond_the_files_are_refused_before_truncating_any(tmp_path, reference):
     run = copy_run(reference, tmp_path / "run")
     # Keep only the first checkpoint, then cut train.csv short: the last CSV checked.

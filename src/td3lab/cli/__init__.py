@@ -79,12 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
 # What each command imports that a KeyboardInterrupt must not land in: torch's import
 # can abort the process on one (a C++ exception), NumPy's half-imported module breaks.
 HEAVY = {
-    "train": ("torch", "gymnasium"),
+    "train": ("torch", "torch._dynamo", "gymnasium"),  # compile's, read as the agent is built
     "eval": ("torch", "gymnasium"),
     "record": ("torch", "gymnasium"),
     "export": ("torch",),
     "compare": ("torch",),
-    "report": ("numpy", "matplotlib.pyplot"),
+    "report": ("numpy", "matplotlib.figure", "matplotlib.backends.backend_agg"),
 }
 
 
@@ -95,6 +95,8 @@ def import_quietly(command: str | None) -> None:
     (`train.signals`) to checkpoint."""
     import importlib
 
+    if signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, None):  # `td3lab ... &` from a
+        return  # script, or a handler not set from Python: left as it is
     default = signal.signal(signal.SIGINT, signal.SIG_DFL)
     for module in HEAVY.get(command or "", ()):
         importlib.import_module(module)
