@@ -834,3 +834,19 @@ def test_a_stop_counts_the_runs_that_finished_during_it_as_finished(
     assert run_compare(out, "--workers", "2") == 130
     err = capsys.readouterr().err
     assert "interrupted; 1 run(s) stopped, 1 finished meanwhile." in err, err
+
+
+def test_the_stop_text_counts_finished_and_stopped_runs(tmp_path: Path) -> None:
+    """Both backends' last line after a Ctrl-C: the runs training when it came that did not
+    finish, and those that did meanwhile (read from their run.json)."""
+    from td3lab.sweep.plan import Planned
+    from td3lab.sweep.progress import stopped_text
+
+    runs = []
+    for i, state in enumerate(("finished", "interrupted", "running")):
+        folder = tmp_path / f"r{i}"
+        folder.mkdir()
+        (folder / "run.json").write_text(json.dumps({"status": state, "steps_done": 3000}))
+        runs.append(Planned("td3", i, [], folder, {"total_steps": 3000}, "unfinished"))
+    assert stopped_text(runs) == "2 run(s) stopped, 1 finished meanwhile"
+    assert stopped_text(runs[1:]) == "2 run(s) stopped"

@@ -29,6 +29,7 @@ from td3lab.sweep.progress import (
     population_line,
     print_plan,
     print_warnings,
+    stopped_text,
 )
 from td3lab.sweep.schedule import auto_workers, cpu_cores, progress_every, threads_per_run
 from td3lab.sweep.trainjob import Command, prepare_population, train_job
@@ -116,12 +117,9 @@ class Pool:
         except KeyboardInterrupt:
             _stop(self.running)
             runs = [p for job, _, _ in self.running.values() for p in job]
-            done = sum(layout.read_status(p.folder).finished(p.total_steps) for p in runs)
-            ended = f"{len(runs) - done} run(s) stopped" + (
-                f", {done} finished meanwhile" if done else ""
-            )
             print(
-                f"td3lab compare: interrupted; {ended}. Rerun the same command to continue.",
+                f"td3lab compare: interrupted; {stopped_text(runs)}. Rerun the same command "
+                "to continue.",
                 file=sys.stderr,
             )
             return 130

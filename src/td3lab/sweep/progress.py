@@ -335,3 +335,10 @@ class Tally:
             print("  rerun the same command to resume unfinished runs")
         print(f"  report: td3lab report {self.out}", flush=True)
         return 1 if r["stopped"] or r["failed"] or r["diverged"] else 0
+
+
+def stopped_text(runs: list[Planned]) -> str:
+    """What a stop of `runs`, the ones training when it came, did: "2 run(s) stopped", and
+    those that finished before they could be stopped."""
+    done = sum(layout.read_status(p.folder).finished(p.total_steps) for p in runs)
+    return f"{len(runs) - done} run(s) stopped" + (f", {done} finished meanwhile" if done else "")

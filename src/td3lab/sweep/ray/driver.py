@@ -24,7 +24,7 @@ from td3lab.sweep.jobs import job_name
 from td3lab.sweep.options import CompareOptions
 from td3lab.sweep.plan import Planned
 from td3lab.sweep.process import last_line, raise_interrupt
-from td3lab.sweep.progress import Tally, job_line, projection_line
+from td3lab.sweep.progress import Tally, job_line, projection_line, stopped_text
 from td3lab.sweep.ray.hub import Hub
 from td3lab.sweep.ray.node import TrainingDied, train_task
 from td3lab.sweep.ray.protocol import (
@@ -372,7 +372,7 @@ class Sweep:
         self.pending.clear()
         self._cancel(force=False)
         deadline = time.monotonic() + INTERRUPT_GRACE_S + 15
-        stopped = len(self.running)
+        runs = [st.p for st in self.running.values()]
         try:
             while self.running and time.monotonic() < deadline:
                 self._drain()
@@ -388,8 +388,8 @@ class Sweep:
             pass
         self._cancel(force=True)
         print(
-            f"td3lab compare: interrupted; {stopped} run(s) stopped. "
-            "Rerun the same command to continue.",
+            f"td3lab compare: interrupted; {stopped_text(runs)}. Rerun the same command "
+            "to continue.",
             file=sys.stderr,
         )
         return 130
