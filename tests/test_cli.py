@@ -378,30 +378,41 @@ def rows_of(path):
         return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
 
 
+def sigint_after(out, total_steps, after_s, disposition):
+    """`python -m td3lab train` of a small Pendulum run into `out`, started with SIGINT
+    set to `disposition` (a terminal's default, or ignored as in `cmd &` from a script),
+    sent SIGINT `after_s` seconds in: its exit status and stderr."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps",
+            str(total_steps), *SMALL, "--out", str(out), "--no-progress"]  # fmt: skip
+    child = subprocess.Popen(
+        [sys.executable, "-m", "td3lab", *argv],
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, disposition),
+    )
+    time.sleep(after_s)
+    child.send_signal(signal.SIGINT)
+    err = child.communicate(timeout=300)[1]
+    return child.returncode, err
+
+
 @pytest.mark.parametrize("after_s", [0.2, 1.0, 2.5])
 def test_ctrl_c_of_a_starting_program_is_quiet(tmp_path, after_s):
     """Ctrl-C of `td3lab train` while it imports or sets up: the program ends as SIGTERM
     ends it, no traceback (a KeyboardInterrupt inside torch's import could even abort);
     once training catches it, a checkpoint and its one line. Either way the run resumes."""
     import signal
-    import subprocess
-    import sys
-    import time
 
     out = tmp_path / "run"
-    argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "3000", *SMALL]
-    child = subprocess.Popen(
-        [sys.executable, "-m", "td3lab", *argv, "--out", str(out), "--no-progress"],
-        stderr=subprocess.PIPE,
-        text=True,
-        # as from a terminal: a test run in the background inherits SIGINT ignored
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
-    time.sleep(after_s)
-    child.send_signal(signal.SIGINT)
-    err = child.communicate(timeout=300)[1]
+    # as from a terminal: a test run in the background inherits SIGINT ignored
+    code, err = sigint_after(out, 3000, after_s, signal.SIG_DFL)
     assert "Traceback" not in err and "Error" not in err, err
-    assert child.returncode in (-signal.SIGINT, 130), (child.returncode, err)
+    assert code in (-signal.SIGINT, 130), (code, err)
     if out.exists():
         r = run_cli("train", "--resume", str(out))
         assert r.returncode == 0, r.stderr
@@ -411,20 +422,8 @@ def test_a_program_started_with_sigint_ignored_keeps_ignoring_it_while_it_starts
     """`td3lab train ... &` from a script inherits SIGINT ignored: a SIGINT while it imports
     does not end it (the quiet Ctrl-C is for a terminal's)."""
     import signal
-    import subprocess
-    import sys
-    import time
 
     out = tmp_path / "run"
-    argv = ["train", "--algo", "td3", "--env", "Pendulum-v1", "--total-steps", "300", *SMALL]
-    child = subprocess.Popen(
-        [sys.executable, "-m", "td3lab", *argv, "--out", str(out), "--no-progress"],
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
-    )
-    time.sleep(0.3)
-    child.send_signal(signal.SIGINT)
-    err = child.communicate(timeout=300)[1]
-    assert child.returncode == 0, err
+    code, err = sigint_after(out, 300, 0.3, signal.SIG_IGN)
+    assert code == 0, err
     assert json.loads((out / "run.json").read_text())["status"] == "finished"

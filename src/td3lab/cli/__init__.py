@@ -83,7 +83,6 @@ HEAVY = {
     "eval": ("torch", "gymnasium"),
     "record": ("torch", "gymnasium"),
     "export": ("torch",),
-    "compare": ("torch",),
     "report": ("numpy", "matplotlib.figure", "matplotlib.backends.backend_agg"),
 }
 
@@ -92,7 +91,8 @@ def import_quietly(command: str | None) -> None:
     """The command's heavy imports with Ctrl-C ending the process as SIGTERM does, then
     Python's Ctrl-C back: from there a KeyboardInterrupt removes any half-written file
     (`runfolder.files`) and `main` says so in one line; training catches it itself
-    (`train.signals`) to checkpoint."""
+    (`train.signals`) to checkpoint. `compare` keeps Python's Ctrl-C throughout, to stop
+    its trainings, and imports torch only where it must (`--workers auto`, populations)."""
     import importlib
 
     if signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, None):  # `td3lab ... &` from a

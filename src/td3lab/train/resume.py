@@ -26,6 +26,7 @@ from td3lab.train.runinfo import resolve_device
 
 if TYPE_CHECKING:
     from td3lab.train.member import Member
+    from td3lab.train.state import Counters
 
 # What resuming leaves to change in the folder: damaged checkpoints (and why), later ones.
 Pending = tuple[list[tuple[Path, str]], list[Path]]
@@ -94,28 +95,24 @@ def open_run(
         if until:  # a population's step that this run does not have
             raise UsageError(f"{run} has no checkpoint at or before step {until:,}")
         trainer.resumed_from = 0  # killed before its first checkpoint: start over
-    check_logs(run, trainer.counters.csv_rows, (trainer.counters.best_eval, loaded))
+    check_logs(run, trainer.counters, loaded)
     return trainer, (damaged, later)
 
 
-def check_logs(
-    run: Path,
-    rows: dict[str, int],
-    best: tuple[tuple[float, int] | None, Path | None] | None = None,
-) -> None:
-    """Refuse a CSV of the run that `settle` could not cut to the `rows` its checkpoint saw
-    (too short, or with columns this td3lab does not write), and given `best` (the
-    checkpoint's best evaluation, which decides when the best policy is saved, and the
-    checkpoint), evaluations whose best is another, naming them, before any file changes."""
+def check_logs(run: Path, counters: Counters, checkpoint: Path | None) -> None:
+    """Refuse a CSV of the run that `settle` could not cut to the rows its `checkpoint`
+    saw (too short, or with columns this td3lab does not write), and evaluations whose best
+    is not the checkpoint's (which decides when the best policy is saved), naming them,
+    before any file changes."""
     for name, header in layout.LOGS.items():
         path = layout.log_path(run, name)
-        kept = truncated_rows(path, header, rows[name])
-        if name == "evals" and best is not None:
-            found, (said, checkpoint) = best_evaluation(kept.decode(errors="replace")), best
-            if found != said:
+        kept = truncated_rows(path, header, counters.csv_rows[name])
+        if name == "evals":
+            found = best_evaluation(kept.decode(errors="replace"))
+            if found != counters.best_eval:
                 raise UsageError(
-                    f"{checkpoint or 'the run'}: its best evaluation (return, step) {said!r} "
-                    f"is not {path.name}'s {found!r}"
+                    f"{checkpoint or run}: its best evaluation (return, step) "
+                    f"{counters.best_eval!r} is not {path.name}'s {found!r}"
                 )
 
 
