@@ -4,9 +4,11 @@ them, so that a fresh clone regenerates a published report."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -50,3 +52,39 @@ def test_kept_runs_still_report(kept: Path, tmp_path: Path) -> None:
 def test_a_results_readme_links_to_files_that_exist(readme: Path) -> None:
     for target in re.findall(r"\]\(([^)#:]+)(?:#[^)]*)?\)", readme.read_text()):
         assert (readme.parent / target).exists(), f"{readme.name} links to missing {target}"
+
+
+QUEUE = ROOT / "scripts" / "study-queue.sh"
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_the_study_queue_is_accepted_by_compare_and_skips_what_was_extended(
+    tmp_path: Path,
+) -> None:
+    """Every command of the background queue passes `compare --dry-run` (a renamed key or
+    preset would stop a lane hours in, unseen), and a 300,000-step item whose run was
+    since extended past it is skipped rather than refused as a shorter total."""
+    extended = tmp_path / "bipedalwalker-v3" / "td3__seed0"
+    extended.mkdir(parents=True)
+    (extended / "config.json").write_text('{"total_steps": 1000000}')
+    env = {
+        "PATH": os.environ["PATH"],
+        "HOME": str(tmp_path),
+        "STUDY": str(tmp_path),
+        "TD3LAB": f"{sys.executable} -m td3lab",
+    }
+    done = subprocess.run(
+        ["bash", str(QUEUE), "check"], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    headers = re.findall(r"^td3lab compare: \d+ run\(s\) into (\S+):", done.stdout, re.M)
+    folders = {Path(h).name for h in headers}
+    assert folders == {
+        "td7", "td7-no-checkpoints", "td7-no-sale", "zoo-settings", "td3-3c-bf16",
+        "bipedalwalker-v3", "td3-3c-m2", "pair-seeds34",
+    }  # fmt: skip
+    # td3 seed 0's 300,000-step item is skipped; seeds 1 and 2 keep theirs
+    single = r"^td3lab compare: 1 run\(s\) into \S+/bipedalwalker-v3:.*\n  1\. td3 seed (\d)"
+    single_td3 = re.findall(single, done.stdout, re.M)
+    assert sorted(single_td3) == ["1", "2"]
+    assert "td3 seed 0: unfinished" in done.stdout
