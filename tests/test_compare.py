@@ -271,6 +271,29 @@ def test_a_dry_run_lists_the_runs_in_the_order_they_start(
         f"0.5 steps/s so far -> {out / 'td3__seed1'}"
     )  # 1,800 steps at its own rate
 
+    # With evaluations past learning_starts, the rate is that of its last 10 intervals: the
+    # random steps (400 in 9 s) and an older interval (50 steps in 100 s) don't count
+    start = json.loads((out / "td3__seed1" / "config.json").read_text())["learning_starts"]
+    steps_and_wall = [
+        (start - 400, 1),
+        (start, 10),
+        *((start + 50 * i, 10 + 100 + 10 * i) for i in range(1, 13)),
+    ]
+    header = layout.LOGS["evals"]
+    rows = [",".join(header)] + [
+        ",".join(
+            str(step) if k == "step" else str(wall) if k == "wall_time" else "0" for k in header
+        )
+        for step, wall in steps_and_wall
+    ]
+    layout.log_path(out / "td3__seed1", "evals").write_text("\n".join(rows) + "\n")
+    # the last 11 evaluations: 500 steps in 100 s, 5 steps/s; 1,800 steps left: 6 min
+    assert layout.recent_rate(out / "td3__seed1") == (5.0, 500)
+    capsys.readouterr()
+    assert run_compare(out, "--dry-run") == 0
+    line = capsys.readouterr().out.splitlines()[4]
+    assert "6 min 00 s left at its 5.0 steps/s over its last 500 steps ->" in line, line
+
 
 def test_unfinished_run_is_resumed(fake: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "cmp"

@@ -567,7 +567,8 @@ def test_a_population_is_extended_exactly(reference, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "extends 3 runs from 1,000 to 1,500 steps" in printed.splitlines()[0]
     planned = re.findall(
-        r"resumes at 1,000/1,500 steps, extends from 1,000, .+ left at its [\d,.]+ steps/s so far "
+        r"resumes at 1,000/1,500 steps, extends from 1,000, .+ left at its [\d,.]+ steps/s "
+        r"(?:so far|over its last [\d,]+ steps) "
         r"\(population of 3\)",
         printed,
     )

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from td3lab.errors import UsageError
-from td3lab.runfolder.files import atomic_write_text, last_row, write_json
+from td3lab.runfolder.files import atomic_write_text, last_row, read_csv, write_json
 from td3lab.text import number
 
 CONFIG = "config.json"
@@ -259,6 +259,26 @@ def read_progress(run: Path) -> dict[str, Any]:
         "eval": number(row.get("return_mean")) if row else None,
         "eval_step": int(number(row.get("step")) or 0) if row else None,
     }
+
+
+def recent_rate(run: Path, intervals: int = 10) -> tuple[float, int] | None:
+    """Steps per second of training as it goes now, and the steps that measured it: over
+    the run's last `intervals` evaluation intervals past `learning_starts` (the random steps
+    before it make no update and go several times faster, and a run's rate changes as its
+    buffer fills). None where its evaluations hold no such interval, or cannot be read: a
+    time left is a display, and a file edited by hand gives none rather than an error."""
+    try:
+        start = read_config(run).get("learning_starts")
+        rows = read_csv(log_path(run, "evals"))
+    except (UsageError, OSError, ValueError):
+        return None
+    start = start if isinstance(start, int) and not isinstance(start, bool) else 0
+    points = [(number(r.get("step")), number(r.get("wall_time"))) for r in rows]
+    points = [(s, w) for s, w in points if s is not None and w is not None and s >= start]
+    if len(points) < 2:
+        return None
+    (s0, w0), (s1, w1) = points[-intervals - 1 :][0], points[-1]
+    return ((s1 - s0) / (w1 - w0), int(s1 - s0)) if s1 > s0 and w1 > w0 else None
 
 
 def _exclusive(path: Path, busy: str) -> IO[str]:

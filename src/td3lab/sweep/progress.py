@@ -61,8 +61,8 @@ def extension_line(runs: list[Planned]) -> str | None:
 
 def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
     """What --dry-run prints: the finished runs, then the jobs in the order they start,
-    each run with its state, its steps so far, the time it has left at its own rate so far
-    (run.json's steps/s) and its folder."""
+    each run with its state, its steps so far, the time it has left at its own rate
+    (`time_left`) and its folder."""
     for p in runs:
         if p.state == "finished":
             print(f"  {p.label}: finished -> {p.folder}")
@@ -75,12 +75,22 @@ def print_plan(runs: list[Planned], jobs: list[list[Planned]]) -> None:
             steps = f", resumes at {done:,}/{p.total_steps:,} steps" if done else ""
             if p.extends_from is not None:
                 steps += f", extends from {p.extends_from:,}"
-            unfinished = p.state == "unfinished"
-            rate = layout.read_status(p.folder).number("steps_per_s") if unfinished else None
-            if rate:
-                left = (p.total_steps - done) / rate
-                steps += f", {duration(left)} left at its {rate:,.1f} steps/s so far"
+            if p.state == "unfinished":
+                steps += time_left(p.folder, p.total_steps - done)
             print(f"  {i}. {p.label}: {p.state}{steps}{together} -> {p.folder}")
+
+
+def time_left(run: Path, steps: int) -> str:
+    """`, 2 h 10 min left at its 20.1 steps/s over its last 50,000 steps`: at the rate of
+    its recent evaluations where it has some past learning_starts; else at run.json's rate
+    over the whole run (`so far`), random steps and starts included."""
+    recent = layout.recent_rate(run)
+    if recent is not None:
+        rate, over = recent
+        span = f"over its last {over:,} steps"
+        return f", {duration(steps / rate)} left at its {rate:,.1f} steps/s {span}"
+    rate = layout.read_status(run).number("steps_per_s")
+    return f", {duration(steps / rate)} left at its {rate:,.1f} steps/s so far" if rate else ""
 
 
 def print_warnings(runs: list[Planned]) -> None:
