@@ -8,8 +8,9 @@
 #
 #   scripts/study-queue.sh start    # both lanes in the background; logs in $STUDY/logs
 #   scripts/study-queue.sh pause    # stop both at a checkpoint (start resumes exactly)
-#   scripts/study-queue.sh status   # what is running, each run folder's steps
-#   scripts/study-queue.sh check    # every command with --dry-run: refused input shows here
+#   scripts/study-queue.sh status   # the trainings running, then what `check` prints
+#   scripts/study-queue.sh check    # every command with --dry-run: each run's steps and time
+#                                   # left, and any refused input (a renamed key, say)
 #
 # STUDY (default /root/study) holds the run folders, outside the work tree. TD3LAB is the
 # command (default: td3lab on PATH, else .venv/bin/td3lab beside this script; words are
@@ -23,7 +24,8 @@ ENV_ID=BipedalWalker-v3
 # One run (or a preset's seeds) into a folder: compare's exit 0 or 1 (a run failed or
 # diverged: the report says so) goes on to the next item; a stop ends the lane. An item
 # whose runs were since extended past its steps (a 300,000-step run of the study, now on
-# its way to 1,000,000) is done: compare would refuse the shorter total.
+# its way to 1,000,000) is done: compare would refuse the shorter total. WORKERS (default
+# 1) trainings at a time.
 item() {
 	local out=$1 algos=$2 seeds=$3 steps=$4
 	shift 4
@@ -37,9 +39,14 @@ item() {
 		set -- "$@" --dry-run
 	elif [ -e "$STUDY/PAUSED" ]; then
 		exit 0
+	else
+		# the other lane may hold this folder (compare refuses a second compare on it)
+		mkdir -p "$STUDY/$out/logs"
+		flock "$STUDY/$out/logs/compare.lock" true
+		[ -e "$STUDY/PAUSED" ] && exit 0
 	fi
 	$TD3LAB compare --algos "$algos" --seeds "$seeds" --env "$ENV_ID" \
-		--total-steps "$steps" --out "$STUDY/$out" --workers 1 --threads 1 \
+		--total-steps "$steps" --out "$STUDY/$out" --workers "${WORKERS:-1}" --threads 1 \
 		--population off "$@"
 	local rc=$?
 	[ -z "${DRY_RUN:-}" ] && [ -e "$STUDY/PAUSED" ] && exit 0
@@ -51,8 +58,8 @@ extended() {
 sys.exit(json.load(open(sys.argv[1]))["total_steps"] <= int(sys.argv[2]))' "$1" "$2"
 }
 
-# Core A: issue 30 (td7 seeds 1-2, then one ablation per part that looks decisive), then the
-# Zoo-settings td3 of docs/results/bipedalwalker-v3-zoo-settings.
+# Core A: issue 30 (td7 seeds 1-2, then one ablation per part that looks decisive), the
+# Zoo-settings td3 of docs/results/bipedalwalker-v3-zoo-settings, and issue 27's td3 seed 4.
 lane_a() {
 	item td7 td7 1 300000 --set precision=fp32
 	item td7 td7 2 300000 --set precision=fp32
@@ -60,31 +67,47 @@ lane_a() {
 	item td7-no-sale td7 0 300000 --set precision=fp32 --set sale=false
 	item zoo-settings td3 0 300000 --set precision=fp32 --set exploration_noise=0.1 \
 		--set exploration_noise_final=0.1 --set gamma=0.98 --set buffer_size=200000
+	item pair-seeds34 td3 4 300000 --set precision=fp32
+	touch "$STUDY/lane-a.done"
 }
 
-# Core B: issue 27 (bf16 td3-3c seed 0; target_critics=2 and the study's td3 interleaved;
-# td3 seeds 3-4), then issue 28 (the study to 1,000,000 steps: the 300,000-step runs in
-# bipedalwalker-v3/ are extended exactly, the disputed pair first).
+# Core B: issue 27 (bf16 td3-3c seed 0; the study's td3 and target_critics=2 interleaved;
+# td3 seed 3), then, once lane A is done too, issue 28 on both cores: the study to
+# 1,000,000 steps (the 300,000-step runs in bipedalwalker-v3/ extended exactly), the
+# disputed pair first.
 lane_b() {
 	item td3-3c-bf16 td3-3c 0 300000 --set precision=bf16
 	for seed in 0 1 2; do
 		item bipedalwalker-v3 td3 "$seed" 300000 --set precision=fp32
 		item td3-3c-m2 td3-3c "$seed" 300000 --set precision=fp32 --set target_critics=2
 	done
-	item pair-seeds34 td3 3,4 300000 --set precision=fp32
-	for algo in td3-3c td3 td3-new-layers td3-1c ddpg; do
-		item bipedalwalker-v3 "$algo" 0,1,2 1000000 --set precision=fp32
+	item pair-seeds34 td3 3 300000 --set precision=fp32
+	while [ -z "${DRY_RUN:-}" ] && [ ! -e "$STUDY/lane-a.done" ]; do
+		[ -e "$STUDY/PAUSED" ] && exit 0
+		sleep "${POLL:-30}"
+	done
+	WORKERS=2 item bipedalwalker-v3 td3-3c,td3 0,1,2 1000000 --set precision=fp32
+	WORKERS=2 item bipedalwalker-v3 td3-new-layers,td3-1c,ddpg 0,1,2 1000000 \
+		--set precision=fp32
+}
+
+# The lanes of the last start that still run (a pid of a process that is no lane is not).
+lanes() {
+	local pid
+	[ -e "$STUDY/lanes.pid" ] || return 0
+	for pid in $(cat "$STUDY/lanes.pid"); do
+		grep -qs study-queue "/proc/$pid/cmdline" && echo "$pid"
 	done
 }
 
 case ${1:-} in
 start)
 	mkdir -p "$STUDY/logs"
-	if [ -e "$STUDY/lanes.pid" ] && kill -0 $(cat "$STUDY/lanes.pid") 2>/dev/null; then
-		echo "$0: the queue is running already (pids $(cat "$STUDY/lanes.pid"))" >&2
+	if [ -n "$(lanes)" ]; then
+		echo "$0: the queue is running already (pids $(lanes | xargs))" >&2
 		exit 2
 	fi
-	rm -f "$STUDY/PAUSED"
+	rm -f "$STUDY/PAUSED" "$STUDY/lane-a.done"
 	stamp=$(date -u +%Y%m%dT%H%M%S)
 	(lane_a) >"$STUDY/logs/a-$stamp.log" 2>&1 </dev/null &
 	a=$!
@@ -93,25 +116,18 @@ start)
 	echo "started: logs in $STUDY/logs/{a,b}-$stamp.log"
 	;;
 pause)
-	[ -e "$STUDY/lanes.pid" ] || { echo "$0: no queue was started in $STUDY" >&2; exit 2; }
 	touch "$STUDY/PAUSED"
 	# the lanes' own compare commands: compare passes the stop on to its trainings
-	for lane in $(cat "$STUDY/lanes.pid"); do pkill -TERM -P "$lane" || true; done
-	while kill -0 $(cat "$STUDY/lanes.pid") 2>/dev/null; do sleep 2; done
+	for lane in $(lanes); do pkill -TERM -P "$lane" || true; done
+	while [ -n "$(lanes)" ]; do sleep 2; done
 	echo "paused: every run at a checkpoint"
 	;;
-check)
+check | status)
+	[ "$1" = status ] && { pgrep -af "td3lab train" | sed 's/.*--out /training: /' || true; }
 	(DRY_RUN=1 lane_a) && (DRY_RUN=1 lane_b)
 	;;
-status)
-	pgrep -af "td3lab train" | sed 's/.*--out //' || echo "nothing running"
-	for run in "$STUDY"/*/*__seed*/; do
-		[ -e "$run/run.json" ] || continue
-		python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], r.get("status"), r.get("steps_done"), "of", r.get("total_steps"))' "$run/run.json" "${run#"$STUDY"/}"
-	done
-	;;
 *)
-	echo "usage: $0 start|pause|status" >&2
+	echo "usage: $0 start|pause|status|check" >&2
 	exit 2
 	;;
 esac

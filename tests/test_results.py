@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -88,3 +89,70 @@ def test_the_study_queue_is_accepted_by_compare_and_skips_what_was_extended(
     single_td3 = re.findall(single, done.stdout, re.M)
     assert sorted(single_td3) == ["1", "2"]
     assert "td3 seed 0: unfinished" in done.stdout
+
+
+def queue_env(tmp_path: Path, fake_body: str) -> dict[str, str]:
+    """The queue with a stand-in for td3lab that logs each compare call's arguments."""
+    fake = tmp_path / "fake-td3lab"
+    fake.write_text(f'#!/bin/bash\necho "$*" >> {tmp_path}/calls.log\n{fake_body}\n')
+    fake.chmod(0o755)
+    study = tmp_path / "study"
+    study.mkdir()
+    env = {"PATH": os.environ["PATH"], "STUDY": str(study), "TD3LAB": str(fake), "POLL": "0.1"}
+    return env
+
+
+def wait_for(condition, seconds: float = 60.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.1)
+
+
+def lanes_alive(study: Path) -> bool:
+    """A lane's process runs (a zombie's command line is empty)."""
+    pids = (study / "lanes.pid").read_text().split()
+    for pid in pids:
+        try:
+            if b"study-queue" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                return True
+        except OSError:
+            pass  # gone
+    return False
+
+
+@pytest.mark.skipif(shutil.which("flock") is None, reason="needs util-linux's flock")
+def test_the_study_queue_runs_each_lane_in_order_and_the_1m_study_after_both(
+    tmp_path: Path,
+) -> None:
+    env = queue_env(tmp_path, "exit 0")
+    study = Path(env["STUDY"])
+    run = subprocess.run(["bash", str(QUEUE), "start"], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    wait_for(lambda: not lanes_alive(study))
+    calls = (tmp_path / "calls.log").read_text().splitlines()
+    outs = [c.split("--out ")[1].split()[0].removeprefix(f"{study}/") for c in calls]
+    # lane A ends with td3 seed 4; the 1M study (both cores) starts only after it
+    last_a = max(i for i, c in enumerate(calls) if "--seeds 4 " in c)
+    million = [i for i, c in enumerate(calls) if "--total-steps 1000000" in c]
+    assert len(million) == 2 and min(million) > last_a
+    assert all("--workers 2" in calls[i] for i in million)
+    assert "--algos td3-3c,td3 " in calls[million[0]]
+    assert outs.count("td7") == 2 and outs.count("td3-3c-m2") == 3
+    assert all("--workers 1" in c for i, c in enumerate(calls) if i not in million)
+
+
+@pytest.mark.skipif(shutil.which("flock") is None, reason="needs util-linux's flock")
+def test_pausing_the_study_queue_stops_both_lanes_and_starts_nothing_more(
+    tmp_path: Path,
+) -> None:
+    env = queue_env(tmp_path, "exec sleep 60")
+    study = Path(env["STUDY"])
+    assert subprocess.run(["bash", str(QUEUE), "start"], env=env).returncode == 0
+    calls = tmp_path / "calls.log"
+    wait_for(lambda: calls.exists() and len(calls.read_text().splitlines()) == 2)
+    again = subprocess.run(["bash", str(QUEUE), "start"], env=env, capture_output=True, text=True)
+    assert again.returncode == 2 and "running already" in again.stderr
+    paused = subprocess.run(["bash", str(QUEUE), "pause"], env=env, timeout=60)
+    assert paused.returncode == 0 and not lanes_alive(study)
+    assert len(calls.read_text().splitlines()) == 2  # the next items were not started
