@@ -873,3 +873,49 @@ def test_the_stop_text_counts_finished_and_stopped_runs(tmp_path: Path) -> None:
         runs.append(Planned("td3", i, [], folder, {"total_steps": 3000}, "unfinished"))
     assert stopped_text(runs) == "2 run(s) stopped, 1 finished meanwhile"
     assert stopped_text(runs[1:]) == "2 run(s) stopped"
+
+
+def test_a_second_signal_while_compare_stops_its_trainings_does_not_cut_the_stop_short() -> None:
+    """A stop sent twice (Ctrl-C pressed again, a script's SIGTERM repeated) while compare
+    waits for its trainings to checkpoint: compare waits on, since its end would kill them."""
+    import signal
+
+    from td3lab.sweep import local
+
+    class CutShort(Exception):
+        pass
+
+    def cut_short(signum, frame) -> None:
+        raise CutShort(signal.Signals(signum).name)
+
+    class Training:  # a training that takes its time to stop
+        def __init__(self) -> None:
+            self.signals: list[int] = []
+            self.stopped = False
+
+        def poll(self) -> int | None:
+            return 130 if self.stopped else None
+
+        def send_signal(self, sig: int) -> None:
+            self.signals.append(sig)
+
+        def wait(self, timeout: float | None = None) -> int:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)  # where a handler would run
+            self.stopped = True
+            return 130
+
+        def kill(self) -> None:
+            raise AssertionError("killed")
+
+    previous = {s: signal.signal(s, cut_short) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        training = Training()
+        local._stop({training: None})
+        assert training.stopped and training.signals == [signal.SIGINT]
+        assert signal.getsignal(signal.SIGTERM) is cut_short  # the handlers come back
+        assert signal.getsignal(signal.SIGINT) is cut_short
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

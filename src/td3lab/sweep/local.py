@@ -161,7 +161,20 @@ class Pool:
 
 
 def _stop(running: dict[subprocess.Popen, Any]) -> None:
-    """Let the trainings stop themselves (they record their status on SIGINT), then kill."""
+    """Let the trainings stop themselves (they record their status on SIGINT), then kill.
+    A second Ctrl-C or SIGTERM meanwhile is ignored: this process ending would kill the
+    trainings (they die with it) while they write their checkpoints, and the stop takes
+    at most INTERRUPT_GRACE_S."""
+    shielded = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in shielded}
+    try:
+        _stop_trainings(running)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _stop_trainings(running: dict[subprocess.Popen, Any]) -> None:
     deadline = time.monotonic() + 2.0
     # A Ctrl-C in the terminal has reached the children already; give them a moment first.
     while time.monotonic() < deadline and any(p.poll() is None for p in running):
