@@ -21,8 +21,9 @@ HERE=$(cd "$(dirname "$0")/.." && pwd)
 TD3LAB=${TD3LAB:-$(command -v td3lab || echo "$HERE/.venv/bin/td3lab")}
 ENV_ID=BipedalWalker-v3
 
-# One run (or a preset's seeds) into a folder: compare's exit 0 or 1 (a run failed or
-# diverged: the report says so) goes on to the next item; a stop ends the lane. An item
+# One run (or a preset's seeds) into a folder: compare's exit 0 or 1 (a run failed,
+# diverged or was stopped by something else than pause: the next start resumes it) goes on
+# to the next item; a refusal (2) or a pause ends the lane. An item
 # whose runs were since extended past its steps (a 300,000-step run of the study, now on
 # its way to 1,000,000) is done: compare would refuse the shorter total. WORKERS (default
 # 1) trainings at a time.
@@ -40,15 +41,18 @@ item() {
 	elif [ -e "$STUDY/PAUSED" ]; then
 		exit 0
 	else
-		# the other lane may hold this folder (compare refuses a second compare on it)
+		# the other lane may train in this folder, and compare refuses a second compare
+		# there: wait for it, holding the folder from here on (compare inherits the lock)
 		mkdir -p "$STUDY/$out/logs"
-		flock "$STUDY/$out/logs/compare.lock" true
+		exec 9>"$STUDY/$out/logs/queue.lock"
+		flock 9
 		[ -e "$STUDY/PAUSED" ] && exit 0
 	fi
 	$TD3LAB compare --algos "$algos" --seeds "$seeds" --env "$ENV_ID" \
 		--total-steps "$steps" --out "$STUDY/$out" --workers "${WORKERS:-1}" --threads 1 \
 		--population off "$@"
 	local rc=$?
+	[ -n "${DRY_RUN:-}" ] || exec 9>&-
 	[ -z "${DRY_RUN:-}" ] && [ -e "$STUDY/PAUSED" ] && exit 0
 	[ "$rc" -le 1 ] || exit "$rc"
 }
@@ -68,7 +72,7 @@ lane_a() {
 	item zoo-settings td3 0 300000 --set precision=fp32 --set exploration_noise=0.1 \
 		--set exploration_noise_final=0.1 --set gamma=0.98 --set buffer_size=200000
 	item pair-seeds34 td3 4 300000 --set precision=fp32
-	touch "$STUDY/lane-a.done"
+	[ -n "${DRY_RUN:-}" ] || touch "$STUDY/lane-a.done"
 }
 
 # Core B: issue 27 (bf16 td3-3c seed 0; the study's td3 and target_critics=2 interleaved;
@@ -91,35 +95,41 @@ lane_b() {
 		--set precision=fp32
 }
 
-# The lanes of the last start that still run (a pid of a process that is no lane is not).
-lanes() {
-	local pid
-	[ -e "$STUDY/lanes.pid" ] || return 0
-	for pid in $(cat "$STUDY/lanes.pid"); do
-		grep -qs study-queue "/proc/$pid/cmdline" && echo "$pid"
-	done
+# Each lane, and every process it starts, holds $STUDY/lanes.lock shared: the queue runs
+# while anyone holds it (a pid file alone can name a process that reused a lane's pid).
+running() {
+	! flock -n -x "$STUDY/lanes.lock" true
+}
+
+lane() {
+	exec 8>>"$STUDY/lanes.lock"
+	flock -s 8
+	"lane_$1"
 }
 
 case ${1:-} in
 start)
 	mkdir -p "$STUDY/logs"
-	if [ -n "$(lanes)" ]; then
-		echo "$0: the queue is running already (pids $(lanes | xargs))" >&2
+	if running; then
+		echo "$0: the queue is running already (lanes $(cat "$STUDY/lanes.pid"))" >&2
 		exit 2
 	fi
 	rm -f "$STUDY/PAUSED" "$STUDY/lane-a.done"
 	stamp=$(date -u +%Y%m%dT%H%M%S)
-	(lane_a) >"$STUDY/logs/a-$stamp.log" 2>&1 </dev/null &
+	(lane a) >"$STUDY/logs/a-$stamp.log" 2>&1 </dev/null &
 	a=$!
-	(lane_b) >"$STUDY/logs/b-$stamp.log" 2>&1 </dev/null &
+	(lane b) >"$STUDY/logs/b-$stamp.log" 2>&1 </dev/null &
 	echo "$a $!" >"$STUDY/lanes.pid"
 	echo "started: logs in $STUDY/logs/{a,b}-$stamp.log"
 	;;
 pause)
 	touch "$STUDY/PAUSED"
-	# the lanes' own compare commands: compare passes the stop on to its trainings
-	for lane in $(lanes); do pkill -TERM -P "$lane" || true; done
-	while [ -n "$(lanes)" ]; do sleep 2; done
+	# the lanes' own children (compare, or a wait): compare passes the stop on to its
+	# trainings and ignores the signal sent again; again until every process is gone
+	while running; do
+		for lane in $(cat "$STUDY/lanes.pid"); do pkill -TERM -P "$lane" || true; done
+		sleep 2
+	done
 	echo "paused: every run at a checkpoint"
 	;;
 check | status)

@@ -156,3 +156,14 @@ def test_pausing_the_study_queue_stops_both_lanes_and_starts_nothing_more(
     paused = subprocess.run(["bash", str(QUEUE), "pause"], env=env, timeout=60)
     assert paused.returncode == 0 and not lanes_alive(study)
     assert len(calls.read_text().splitlines()) == 2  # the next items were not started
+
+
+def test_checking_the_study_queue_changes_nothing_in_its_folder(tmp_path: Path) -> None:
+    """`check` (and `status`) dry-run every command: no marker that would start the
+    1,000,000-step study early, no lock, no folder."""
+    env = queue_env(tmp_path, "exit 0")
+    study = Path(env["STUDY"])
+    done = subprocess.run(["bash", str(QUEUE), "check"], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert list(study.iterdir()) == []
+    assert len((tmp_path / "calls.log").read_text().splitlines()) == 16
