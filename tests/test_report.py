@@ -1040,6 +1040,17 @@ def test_a_milestones_median_counts_the_seeds_that_never_got_there_as_last() -> 
     assert median_first([None, None, 5]) is None and median_first([]) is None
 
 
+@pytest.mark.parametrize("k,n", [(0, 1), (0, 3), (1, 3), (3, 5), (5, 5), (7, 20)])
+def test_the_exact_interval_of_a_share_of_seeds_is_clopper_pearsons(k: int, n: int) -> None:
+    """Against its definition by beta quantiles (scipy, where rliable brings it)."""
+    beta = pytest.importorskip("scipy.stats").beta
+    lo, hi = stats.clopper_pearson(k, n)
+    assert lo == (0.0 if k == 0 else pytest.approx(beta.ppf(0.025, k, n - k + 1), abs=1e-9))
+    assert hi == (1.0 if k == n else pytest.approx(beta.ppf(0.975, k + 1, n - k), abs=1e-9))
+    with pytest.raises(ValueError):
+        stats.clopper_pearson(n + 1, n)
+
+
 def test_the_report_says_how_many_seeds_walk_and_when(tmp_path: Path) -> None:
     """Walking, by evaluation: two seeds of three walk (the third scores 260 running out the
     clock), one never at 300; the median first walk is the later walker's, and a fall
@@ -1055,8 +1066,10 @@ def test_the_report_says_how_many_seeds_walk_and_when(tmp_path: Path) -> None:
     section = md[md.index("## Walking, by evaluation") : md.index("## Overestimation")]
     row = next(line for line in section.splitlines() if line.startswith("| td3 "))
     assert [c.strip() for c in row.strip("|").split("|")] == [
-        "td3", "3", "2/3", "11,000", "1/3", "not by the median seed", "1, —, —"
+        "td3", "3", "2/3 [9%, 99%]", "11,000", "1/3 [1%, 91%]", "not by the median seed",
+        "1, —, —"
     ]  # fmt: skip
+    assert "Clopper-Pearson" in section
     assert "at least 250" in section and "below 200" in section
     status = json.loads((tmp_path / "td3__seed2" / "run.json").read_text())
     (tmp_path / "td3__seed2" / "run.json").write_text(json.dumps({**status, "status": "running"}))

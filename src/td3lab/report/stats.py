@@ -6,6 +6,7 @@ the report relies on, and these docstrings state them once more where they are c
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -270,3 +271,27 @@ def bootstrap_mean_band(
     tail = (1.0 - level) / 2.0 * 100.0
     lo, hi = np.percentile(samples, [tail, 100.0 - tail], axis=0)
     return mean, lo, hi
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) interval of a proportion from k successes in n trials:
+    below, the p with P(X >= k) = (1 - level) / 2; above, the p with P(X <= k) the same;
+    0 below for k = 0 and 1 above for k = n. Each is found by bisection on the binomial
+    distribution function, which falls as p grows."""
+    if n < 1 or not 0 <= k <= n:
+        raise ValueError(f"{k} successes in {n} trials")
+    alpha = (1.0 - level) / 2.0
+
+    def cdf(j: int, p: float) -> float:  # P(X <= j)
+        return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(j + 1))
+
+    def solve(j: int, target: float) -> float:  # the p with cdf(j, p) = target
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if cdf(j, mid) > target else (lo, mid)
+        return (lo + hi) / 2
+
+    lower = 0.0 if k == 0 else solve(k - 1, 1.0 - alpha)
+    upper = 1.0 if k == n else solve(k, alpha)
+    return lower, upper

@@ -17,6 +17,7 @@ from td3lab.report.metrics import (
     GroupMetrics,
     median_first,
 )
+from td3lab.report.stats import clopper_pearson
 from td3lab.text import duration
 
 
@@ -132,7 +133,9 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
     fall = " / ".join(f"{FALLS_RETURN * t:g}" for t in levels)
 
     def count(first: list[int | None]) -> str:
-        return f"{sum(s is not None for s in first)}/{len(first)}"
+        k, n = sum(s is not None for s in first), len(first)
+        lo, hi = clopper_pearson(k, n)
+        return f"{k}/{n} [{lo:.0%}, {hi:.0%}]"
 
     def median(gm: GroupMetrics, first: list[int | None]) -> str:
         m = median_first(first)
@@ -164,7 +167,9 @@ def _walking(doc: Document, metrics: list[GroupMetrics], thresholds: dict) -> No
         f"A run walks at its first evaluation with a mean return of at least {walk} "
         f"({WALKS_RETURN:.3g} of the threshold) and, where a successful episode ends before "
         f"the time limit ({', '.join(sorted(TIME_LIMIT_FAILS))}), under "
-        f"{STANDS_TRUNCATED:.0%} of its episodes cut by it. A median counts a seed that "
+        f"{STANDS_TRUNCATED:.0%} of its episodes cut by it. Beside each count of seeds, "
+        "the exact 95% (Clopper-Pearson) interval of the share of runs that would: with "
+        "few seeds it is wide, and it is what the count can say. A median counts a seed that "
         "never got there as later than any (with an even number of seeds it lies midway "
         "between the two middle seeds' steps). After a run's first evaluation at the "
         f"threshold, the last column counts its evaluations below {fall} "
