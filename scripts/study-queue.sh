@@ -133,7 +133,10 @@ pause)
 	echo "paused: every run at a checkpoint"
 	;;
 check | status)
-	[ "$1" = status ] && { pgrep -af "td3lab train" | sed 's/.*--out /training: /' || true; }
+	if [ "$1" = status ]; then
+		pgrep -af "td3lab train" | grep -E -- "(--out|--resume) $STUDY/" |
+			sed -E 's/.*(--out|--resume) ([^ ]+).*/training: \2/'
+	fi
 	(DRY_RUN=1 lane_a) && (DRY_RUN=1 lane_b)
 	;;
 *)
