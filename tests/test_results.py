@@ -102,6 +102,13 @@ def queue_env(tmp_path: Path, fake_body: str) -> dict[str, str]:
     return env
 
 
+def start_queue(tmp_path: Path, fake_body: str) -> tuple[dict[str, str], Path]:
+    env = queue_env(tmp_path, fake_body)
+    run = subprocess.run(["bash", str(QUEUE), "start"], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    return env, Path(env["STUDY"])
+
+
 def wait_for(condition, seconds: float = 60.0) -> None:
     deadline = time.monotonic() + seconds
     while not condition():
@@ -125,10 +132,7 @@ def lanes_alive(study: Path) -> bool:
 def test_the_study_queue_runs_each_lane_in_order_and_the_1m_study_after_both(
     tmp_path: Path,
 ) -> None:
-    env = queue_env(tmp_path, "exit 0")
-    study = Path(env["STUDY"])
-    run = subprocess.run(["bash", str(QUEUE), "start"], env=env, capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr
+    env, study = start_queue(tmp_path, "exit 0")
     wait_for(lambda: not lanes_alive(study))
     calls = (tmp_path / "calls.log").read_text().splitlines()
     outs = [c.split("--out ")[1].split()[0].removeprefix(f"{study}/") for c in calls]
@@ -146,9 +150,7 @@ def test_the_study_queue_runs_each_lane_in_order_and_the_1m_study_after_both(
 def test_pausing_the_study_queue_stops_both_lanes_and_starts_nothing_more(
     tmp_path: Path,
 ) -> None:
-    env = queue_env(tmp_path, "exec sleep 60")
-    study = Path(env["STUDY"])
-    assert subprocess.run(["bash", str(QUEUE), "start"], env=env).returncode == 0
+    env, study = start_queue(tmp_path, "exec sleep 60")
     calls = tmp_path / "calls.log"
     wait_for(lambda: calls.exists() and len(calls.read_text().splitlines()) == 2)
     again = subprocess.run(["bash", str(QUEUE), "start"], env=env, capture_output=True, text=True)
