@@ -147,6 +147,39 @@ def test_new_transitions_get_max_priority_which_update_raises_and_reset_lowers()
     assert buf.priority[2] == 1.5
 
 
+def test_a_repeated_index_keeps_its_last_priority_whatever_the_order_of_the_writes():
+    buf = lap_buffer([1.0] * 6)
+    idx = torch.tensor([4, 1, 4, 0, 1, 4, 5])
+    buf.update_priority(idx, torch.tensor([2.0, 3.0, 5.0, 7.0, 11.0, 13.0, 17.0]))
+    assert buf.priority[:6].tolist() == [7.0, 11.0, 1.0, 1.0, 13.0, 17.0]
+    assert buf.max_priority == 17.0
+
+
+@pytest.mark.parametrize(
+    "device",
+    [
+        "cpu",
+        pytest.param(
+            "cuda",
+            marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device"),
+        ),
+    ],
+)
+def test_repeated_indices_write_as_one_by_one_on_every_device(device):
+    """Last-write-wins one write at a time, on a batch of many repeats: CUDA's index_put_
+    alone keeps any one of them, which differs from run to run."""
+    g = torch.Generator().manual_seed(0)
+    idx, vals = torch.randint(0, 6, (50_000,), generator=g), torch.rand(50_000, generator=g)
+    want = torch.ones(6)
+    for i, v in zip(idx.tolist(), vals.tolist(), strict=True):
+        want[i] = v
+    buf = ReplayBuffer(9, 2, 1, torch.device(device), 0, prioritized=True)
+    for _ in range(6):
+        buf.add([0.0, 0.0], [0.0], 0.0, [0.0, 0.0], False)
+    buf.update_priority(idx.to(device), vals.to(device))
+    assert torch.equal(buf.priority[:6].cpu(), want)
+
+
 def test_priorities_round_trip_and_impossible_states_are_refused_before_loading():
     buf = lap_buffer([1.0, 2.5, 1.2])
     state = buf.state_dict()

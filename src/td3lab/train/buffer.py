@@ -135,9 +135,13 @@ class ReplayBuffer:
 
     def update_priority(self, indices: torch.Tensor, priority: torch.Tensor) -> None:
         """LAP: the sampled transitions' new priorities; the max priority (what new
-        transitions get) rises to their max. A repeated index keeps one of its values."""
+        transitions get) rises to their max. A repeated index keeps its last value."""
         priority = priority.detach().to(self.priority.dtype)
-        self.priority[indices] = priority
+        # Every write of a repeated index carries that index's last value: index_put_ keeps
+        # any one of repeated writes on CUDA, and a resumed run would then differ.
+        order = torch.sort(indices, stable=True)
+        last = torch.searchsorted(order.values, order.values, right=True) - 1
+        self.priority[order.values] = priority[order.indices[last]]
         self._resum(indices // BLOCK)  # a block twice: the same sum twice (no unique: no sync)
         torch.maximum(self.max_priority, priority.max(), out=self.max_priority)
 
