@@ -62,8 +62,8 @@ extended() {
 sys.exit(json.load(open(sys.argv[1]))["total_steps"] <= int(sys.argv[2]))' "$1" "$2"
 }
 
-# Core A: issue 30 (td7 seeds 1-2, then one ablation per part that looks decisive), the
-# Zoo-settings td3 of docs/results/bipedalwalker-v3-zoo-settings, and issue 27's td3 seed 4.
+# Core A: issue 30 (td7 seeds 1-2, then one ablation per part that looks decisive), then
+# the Zoo-settings td3 of docs/results/bipedalwalker-v3-zoo-settings, which no issue waits on.
 lane_a() {
 	item td7 td7 1 300000 --set precision=fp32
 	item td7 td7 2 300000 --set precision=fp32
@@ -71,14 +71,13 @@ lane_a() {
 	item td7-no-sale td7 0 300000 --set precision=fp32 --set sale=false
 	item zoo-settings td3 0 300000 --set precision=fp32 --set exploration_noise=0.1 \
 		--set exploration_noise_final=0.1 --set gamma=0.98 --set buffer_size=200000
-	item pair-seeds34 td3 4 300000 --set precision=fp32
 	[ -n "${DRY_RUN:-}" ] || touch "$STUDY/lane-a.done"
 }
 
-# Core B: issue 27 (bf16 td3-3c seed 0; the study's td3 and target_critics=2 interleaved;
-# td3 seed 3), then, once lane A is done too, issue 28 on both cores: the study to
-# 1,000,000 steps (the 300,000-step runs in bipedalwalker-v3/ extended exactly), the
-# disputed pair first.
+# Core B: issue 27, all of its runs in one lane so that it closes as soon as they can (bf16
+# td3-3c seed 0; the study's td3 and target_critics=2 interleaved; td3 seeds 3-4), then,
+# once lane A is done too, issue 28 on both cores: the study to 1,000,000 steps (the
+# 300,000-step runs in bipedalwalker-v3/ extended exactly), the disputed pair first.
 lane_b() {
 	item td3-3c-bf16 td3-3c 0 300000 --set precision=bf16
 	for seed in 0 1 2; do
@@ -86,6 +85,7 @@ lane_b() {
 		item td3-3c-m2 td3-3c "$seed" 300000 --set precision=fp32 --set target_critics=2
 	done
 	item pair-seeds34 td3 3 300000 --set precision=fp32
+	item pair-seeds34 td3 4 300000 --set precision=fp32
 	while [ -z "${DRY_RUN:-}" ] && [ ! -e "$STUDY/lane-a.done" ]; do
 		[ -e "$STUDY/PAUSED" ] && exit 0
 		sleep "${POLL:-30}"

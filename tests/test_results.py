@@ -136,13 +136,17 @@ def test_the_study_queue_runs_each_lane_in_order_and_the_1m_study_after_both(
     wait_for(lambda: not lanes_alive(study))
     calls = (tmp_path / "calls.log").read_text().splitlines()
     outs = [c.split("--out ")[1].split()[0].removeprefix(f"{study}/") for c in calls]
-    # lane A ends with td3 seed 4; the 1M study (both cores) starts only after it
-    last_a = max(i for i, c in enumerate(calls) if "--seeds 4 " in c)
+    # lane A ends with the Zoo-settings td3; the 1M study (both cores) starts only after it
+    last_a = max(i for i, c in enumerate(calls) if "zoo-settings" in c)
     million = [i for i, c in enumerate(calls) if "--total-steps 1000000" in c]
     assert len(million) == 2 and min(million) > last_a
     assert all("--workers 2" in calls[i] for i in million)
     assert "--algos td3-3c,td3 " in calls[million[0]]
     assert outs.count("td7") == 2 and outs.count("td3-3c-m2") == 3
+    # issue 27's td3 seeds 3 and 4, one lane, in order, before the 1M study
+    pair = [i for i, out in enumerate(outs) if out == "pair-seeds34"]
+    assert ["--seeds 3 " in calls[i] for i in pair] == [True, False]
+    assert "--seeds 4 " in calls[pair[1]] and pair[1] < min(million)
     assert all("--workers 1" in c for i, c in enumerate(calls) if i not in million)
 
 
