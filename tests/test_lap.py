@@ -59,11 +59,13 @@ def test_update_critics_returns_the_priorities_of_the_critics_before_their_step(
     assert torch.allclose(got, priority) and stats[0].item() == pytest.approx(loss.item())
 
 
-def lap_buffer(priorities, seed=0):
-    buf = ReplayBuffer(len(priorities) + 3, 2, 1, CPU, seed, prioritized=True)
+def lap_buffer(priorities, seed=0, device=CPU):
+    buf = ReplayBuffer(len(priorities) + 3, 2, 1, device, seed, prioritized=True)
     for _ in priorities:
         buf.add([0.0, 0.0], [0.0], 0.0, [0.0, 0.0], False)
-    buf.update_priority(torch.arange(len(priorities)), torch.tensor(priorities))
+    buf.update_priority(
+        torch.arange(len(priorities), device=device), torch.tensor(priorities, device=device)
+    )
     return buf
 
 
@@ -173,9 +175,7 @@ def test_repeated_indices_write_as_one_by_one_on_every_device(device):
     want = torch.ones(6)
     for i, v in zip(idx.tolist(), vals.tolist(), strict=True):
         want[i] = v
-    buf = ReplayBuffer(9, 2, 1, torch.device(device), 0, prioritized=True)
-    for _ in range(6):
-        buf.add([0.0, 0.0], [0.0], 0.0, [0.0, 0.0], False)
+    buf = lap_buffer([1.0] * 6, device=torch.device(device))
     buf.update_priority(idx.to(device), vals.to(device))
     assert torch.equal(buf.priority[:6].cpu(), want)
 

@@ -138,7 +138,8 @@ class ReplayBuffer:
         transitions get) rises to their max. A repeated index keeps its last value."""
         priority = priority.detach().to(self.priority.dtype)
         # Every write of a repeated index carries that index's last value: index_put_ keeps
-        # any one of repeated writes on CUDA, and a resumed run would then differ.
+        # any one of repeated writes where it runs in parallel (CUDA; a CPU on large
+        # writes), and a resumed run would then differ.
         order = torch.sort(indices, stable=True)
         last = torch.searchsorted(order.values, order.values, right=True) - 1
         self.priority[order.values] = priority[order.indices[last]]
